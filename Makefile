@@ -1,0 +1,39 @@
+# Two commands on a fresh machine: `make demo` and `make test`.
+# Both create .venv if it is absent and install what they need from the package registries.
+PYTHON ?= python3
+VENV   := .venv
+BIN    := $(VENV)/bin
+# Re-install when the dependency list changes.
+STAMP  := $(VENV)/.installed-$(shell cat pyproject.toml | cksum | cut -d' ' -f1)
+EXTRAS ?= train,bench,dev
+DEMO_ARGS ?=
+
+.PHONY: demo test bench venv clean-venv help
+
+help:
+	@echo "make demo   - set up .venv and run the demo (see README)"
+	@echo "make test   - set up .venv and run the test suite"
+	@echo "make bench  - set up .venv and run the benchmark suite (edge-bench run)"
+
+$(STAMP): pyproject.toml
+	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	@# torch first, pinned: it is a CPU build on this machine's disk; a bare `torch` would pull CUDA.
+	$(BIN)/python -m pip install --quiet "torch==2.13.0"
+	$(BIN)/python -m pip install --quiet -e ".[$(EXTRAS)]"
+	@rm -f $(VENV)/.installed-*
+	@touch $@
+
+venv: $(STAMP)
+
+demo: $(STAMP)
+	$(BIN)/edge-models demo $(DEMO_ARGS)
+
+test: $(STAMP)
+	$(BIN)/python -m pytest -q
+
+bench: $(STAMP)
+	$(BIN)/edge-bench run
+
+clean-venv:
+	rm -rf $(VENV)

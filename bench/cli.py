@@ -1,0 +1,11 @@
+"""``edge-bench``: CPU benchmarks of every stage, side by side."""
+
+from calib._cli import dispatch
+
+COMMANDS = {
+    "run": ("bench.suite", "run the benchmark suite and write tables, JSON and plots"),
+}
+
+
+def main(argv=None) -> int:
+    return dispatch("edge-bench", "CPU benchmarks with onnxruntime.", COMMANDS, argv)

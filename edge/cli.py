@@ -1,0 +1,13 @@
+"""``edge``: the on-robot daemon and its tools."""
+
+from calib._cli import dispatch
+
+COMMANDS = {
+    "run": ("edge.commands.run", "run the on-robot daemon (no config: the synthetic demo)"),
+    "plan": ("edge.commands.plan", "measure the detector and print the rate-scheduling analysis"),
+    "receive": ("edge.commands.receive", "a minimal base-station receiver that acknowledges and stores reports"),
+}
+
+
+def main(argv=None) -> int:
+    return dispatch("edge", "EaRLaP on-robot runtime.", COMMANDS, argv)
