@@ -1,0 +1,247 @@
+"""The deployment bundle: the one contract between the workstation (export/) and the robot (edge/).
+
+A bundle is a directory::
+
+    DIR/bundle.json          schema-versioned description (this module validates it)
+    DIR/*.onnx               one graph per target (fp32 reference, int8 cpu, int8 tensorrt)
+    DIR/tensorrt/...         build script, calibration cache (optional)
+    DIR/report.md            what each export stage cost and kept
+
+``bundle.json`` names every file with its sha256; the robot refuses a bundle whose files do not
+match, whose schema it does not know, or whose keys are missing. export/ writes bundles with
+:func:`write_bundle_json`; edge/ reads them with :func:`load_bundle`.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from calib.errors import UserError
+
+SCHEMA = "earlap-bundle"
+SCHEMA_VERSION = 1
+BUNDLE_FILE = "bundle.json"
+
+InputFormat = Literal["float32_nchw", "uint8_nhwc"]
+Precision = Literal["fp32", "fp16", "int8"]
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class FileEntry(_Strict):
+    file: str  # relative to the bundle directory
+    sha256: str = Field(pattern=r"^[0-9a-f]{64}$")
+    bytes: int = Field(ge=0)
+
+
+class GraphEntry(FileEntry):
+    """One ONNX graph of the bundle."""
+
+    target: Literal["reference", "cpu", "tensorrt"]
+    precision: Precision
+    input_format: InputFormat
+    channels: Literal["rgb", "bgr"] = "rgb"  # channel order the graph's input expects
+    input_name: str = "images"
+    output_name: str = "output"
+    batch: int = Field(1, ge=1)  # static batch of the graph
+    quantization: dict[str, Any] = Field(default_factory=dict)  # how it was quantized (for int8)
+    fp32_layers: list[str] = Field(default_factory=list)  # layers that stayed in float
+
+
+class ModelInfo(_Strict):
+    cfg: str
+    nc: int = Field(ge=1)
+    names: list[str]
+    strides: list[int]
+    anchors_px: list[list[list[float]]]  # (nl, na, 2) anchor sizes in input pixels
+    act: Literal["silu", "relu"]
+    params: int = Field(ge=0)
+    gmacs: float = Field(ge=0)
+
+    @model_validator(mode="after")
+    def _check(self):
+        if len(self.names) != self.nc:
+            raise ValueError(f"names has {len(self.names)} entries but nc is {self.nc}")
+        if len(self.anchors_px) != len(self.strides):
+            raise ValueError(f"{len(self.anchors_px)} anchor levels but {len(self.strides)} strides")
+        return self
+
+
+class InputInfo(_Strict):
+    width: int = Field(gt=0)
+    height: int = Field(gt=0)
+    pad_value: int = 114
+    interpolation: Literal["linear"] = "linear"
+
+
+class NmsInfo(_Strict):
+    iou: float = Field(0.45, gt=0, le=1)
+    max_det: int = Field(300, ge=1)
+
+
+class BundleInfo(_Strict):
+    schema_: Literal["earlap-bundle"] = Field(SCHEMA, alias="schema")
+    schema_version: int
+    created_utc: str
+    tool_version: str
+    model: ModelInfo
+    input: InputInfo
+    graphs: dict[str, GraphEntry]
+    thresholds: dict[str, float]  # f1: per-class confidence thresholds t_l
+    nms: NmsInfo = Field(default_factory=NmsInfo)
+    files: dict[str, FileEntry] = Field(default_factory=dict)  # other hashed files (scripts, caches)
+    provenance: dict[str, Any] = Field(default_factory=dict)
+    stages: list[dict[str, Any]] = Field(default_factory=list)  # one row per export stage
+
+    model_config = ConfigDict(extra="forbid", populate_by_name=True)
+
+    @model_validator(mode="after")
+    def _check(self):
+        if self.schema_version != SCHEMA_VERSION:
+            raise ValueError(f"schema_version {self.schema_version} is not supported (this runtime reads {SCHEMA_VERSION})")
+        if not self.graphs:
+            raise ValueError("no graphs")
+        unknown = sorted(set(self.thresholds) - set(self.model.names))
+        if unknown:
+            raise ValueError(f"thresholds for unknown classes {unknown}")
+        for name, t in self.thresholds.items():
+            if not 0.0 <= t <= 1.0:
+                raise ValueError(f"threshold for {name!r} is {t}, must be in [0, 1]")
+        return self
+
+
+class Bundle:
+    """A loaded, verified bundle."""
+
+    def __init__(self, root: Path, info: BundleInfo):
+        self.root = root
+        self.info = info
+
+    @property
+    def names(self) -> list[str]:
+        return list(self.info.model.names)
+
+    def threshold_array(self, default: float = 0.25):
+        """Per-class thresholds t_l as an array indexed by class id."""
+        import numpy as np
+
+        return np.array([self.info.thresholds.get(n, default) for n in self.info.model.names], dtype=np.float32)
+
+    def graph(self, target: str = "cpu") -> GraphEntry:
+        """The graph for a target: that target's own graph, else the fp32 reference."""
+        if target in self.info.graphs:
+            return self.info.graphs[target]
+        for key, g in self.info.graphs.items():
+            if g.target == target:
+                return g
+        if target == "cpu":  # the reference graph runs on a CPU too, only slower
+            for key, g in self.info.graphs.items():
+                if g.target == "reference":
+                    return g
+        raise UserError(
+            f"bundle {self.root} has no graph for target {target!r} (it has: {', '.join(self.info.graphs)}); "
+            "rebuild it with edge-export build --targets ..."
+        )
+
+    def path(self, entry: FileEntry) -> Path:
+        return self.root / entry.file
+
+
+def sha256_file(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while True:
+            block = f.read(chunk)
+            if not block:
+                break
+            h.update(block)
+    return h.hexdigest()
+
+
+def file_entry(root: str | os.PathLike, rel: str) -> dict[str, Any]:
+    """A ``{file, sha256, bytes}`` record for ``root/rel`` (export uses it to describe what it wrote)."""
+    p = Path(root) / rel
+    return {"file": rel, "sha256": sha256_file(p), "bytes": p.stat().st_size}
+
+
+def _format_validation_error(where: Path, exc: ValidationError) -> str:
+    err = exc.errors()[0]
+    loc = ".".join(str(x) for x in err.get("loc", ()) if x != "__root__") or "(top level)"
+    more = f" (and {len(exc.errors()) - 1} more)" if len(exc.errors()) > 1 else ""
+    return f"{where}: key {loc}: {err.get('msg', 'invalid')}{more}"
+
+
+def load_bundle(root: str | os.PathLike, verify: bool = True) -> Bundle:
+    """Read and validate ``root/bundle.json``; with ``verify``, check every file's sha256."""
+    root = Path(root)
+    meta = root / BUNDLE_FILE
+    if not root.is_dir():
+        raise UserError(f"bundle {root} is not a directory; give the folder that edge-export build wrote")
+    if not meta.is_file():
+        raise UserError(f"{meta} is missing; {root} is not a bundle (edge-export build writes one)")
+    try:
+        raw = json.loads(meta.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise UserError(f"{meta}: not valid JSON ({exc})") from None
+    if not isinstance(raw, dict):
+        raise UserError(f"{meta}: expected a JSON object at the top level")
+    if raw.get("schema") != SCHEMA:
+        raise UserError(f"{meta}: schema is {raw.get('schema')!r}, expected {SCHEMA!r}")
+    version = raw.get("schema_version")
+    if version != SCHEMA_VERSION:
+        raise UserError(
+            f"{meta}: schema_version {version!r} is not supported by this runtime (it reads {SCHEMA_VERSION}); "
+            "rebuild the bundle with a matching edge-export"
+        )
+    try:
+        info = BundleInfo.model_validate(raw)
+    except ValidationError as exc:
+        raise UserError(_format_validation_error(meta, exc)) from None
+    bundle = Bundle(root, info)
+    if verify:
+        entries = list(info.graphs.items()) + list(info.files.items())
+        for key, entry in entries:
+            p = bundle.path(entry)
+            if not p.is_file():
+                raise UserError(f"{meta}: {key}: file {entry.file} is missing")
+            digest = sha256_file(p)
+            if digest != entry.sha256:
+                raise UserError(
+                    f"{meta}: {key}: sha256 of {entry.file} is {digest[:12]}..., bundle.json says {entry.sha256[:12]}...; "
+                    "the file was modified or corrupted: rebuild or re-copy the bundle"
+                )
+    return bundle
+
+
+def write_bundle_json(root: str | os.PathLike, data: dict[str, Any]) -> BundleInfo:
+    """Validate ``data`` against the schema and write ``root/bundle.json`` atomically."""
+    root = Path(root)
+    data = dict(data)
+    data.setdefault("schema", SCHEMA)
+    data.setdefault("schema_version", SCHEMA_VERSION)
+    try:
+        info = BundleInfo.model_validate(data)
+    except ValidationError as exc:
+        raise ValueError(_format_validation_error(root / BUNDLE_FILE, exc)) from None
+    text = json.dumps(info.model_dump(by_alias=True), indent=2, sort_keys=False) + "\n"
+    fd, tmp = tempfile.mkstemp(prefix=".bundle-", suffix=".json", dir=root)
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, root / BUNDLE_FILE)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return info
