@@ -1,0 +1,1 @@
+"""``edge-calib`` sub-commands (each provides ``add_arguments(parser)`` and ``run(args) -> int``)."""
