@@ -57,9 +57,9 @@ class Letterbox:
         b = np.asarray(boxes_xyxy, dtype=np.float32).copy()
         b[..., [0, 2]] = (b[..., [0, 2]] - self.left) / self.sx
         b[..., [1, 3]] = (b[..., [1, 3]] - self.top) / self.sy
-        if clip:
-            np.clip(b[..., [0, 2]], 0, self.src_w, out=b[..., [0, 2]])
-            np.clip(b[..., [1, 3]], 0, self.src_h, out=b[..., [1, 3]])
+        if clip:  # strided views (a fancy-indexed ``out=`` would clip a temporary copy and drop the result)
+            np.clip(b[..., 0::2], 0, self.src_w, out=b[..., 0::2])
+            np.clip(b[..., 1::2], 0, self.src_h, out=b[..., 1::2])
         return b
 
 

@@ -1,0 +1,408 @@
+"""The detector runtime (f1): bundle in, ``Detections`` per frame out.
+
+::
+
+    det = Detector("bundles/demo", target="cpu", threads=2)
+    dets = det([frame_a, frame_b])          # list of Detections, boxes in each frame's pixels
+    out = det.raw(batch)                    # (N, anchors, 5 + nc) graph output, for benchmarks and eval
+
+Loading checks the bundle (schema, sha256 of every file), opens ONE session on the graph for the
+target, and checks the graph's input and output names, shapes and dtypes against ``bundle.json``;
+each failure is a one-line :class:`calib.errors.UserError` at load time. A call letterboxes the
+frames into preallocated batch slots (``edge.preprocess``), runs the graph in chunks of its static
+batch (the last chunk padded), decodes, applies the per-class thresholds and class-aware NMS
+(``edge.postprocess``) and maps boxes back to source pixels.
+
+Targets: ``cpu`` (the bundle's CPU INT8 graph, else its fp32 reference; CPU provider),
+``reference`` (the fp32 graph on CPU), ``tensorrt`` (the TensorRT QDQ graph on onnxruntime's
+TensorRT EP, CUDA EP for the rest), ``cuda`` (the fp32 graph on the CUDA EP). ``providers``
+overrides the execution providers; ``backend="tensorrt"`` runs a native TensorRT engine instead.
+
+A Detector is not thread-safe: one per inference thread.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from calib.errors import UserError
+from edge.backends.base import Runner, TensorSpec
+from edge.backends.ort import OrtSessionLoader, TensorRTOptions
+from edge.bundle import Bundle, GraphEntry, load_bundle
+from edge.letterbox import Letterbox
+from edge.postprocess import postprocess
+from edge.preprocess import Preprocessor, check_image
+from edge.types import Detections, Frame, FrameError
+
+log = logging.getLogger(__name__)
+
+#: target -> (bundle graph target, default execution providers)
+TARGETS: dict[str, tuple[str, list[str]]] = {
+    "cpu": ("cpu", ["cpu"]),
+    "reference": ("reference", ["cpu"]),
+    "tensorrt": ("tensorrt", ["tensorrt", "cuda"]),
+    "cuda": ("reference", ["cuda"]),  # no reference graph: the cpu graph (CUDA EP runs QDQ too, slower)
+}
+
+
+@dataclass
+class DetectorStats:
+    """Running totals since the detector was made (the daemon's metrics read them)."""
+
+    frames: int = 0  # frames detected
+    rejected: int = 0  # bad frames skipped (skip_bad=True)
+    batches: int = 0  # graph runs
+    pre_s: float = 0.0
+    infer_s: float = 0.0
+    post_s: float = 0.0
+
+    def per_frame_ms(self) -> dict[str, float]:
+        n = max(self.frames, 1)
+        return {"pre": 1e3 * self.pre_s / n, "infer": 1e3 * self.infer_s / n, "post": 1e3 * self.post_s / n}
+
+
+def expected_anchor_count(width: int, height: int, strides: Sequence[int], anchors_px) -> int:
+    """Rows of the decoded output: sum over levels of na * (H / s) * (W / s)."""
+    total = 0
+    for s, level in zip(strides, anchors_px):
+        if width % s or height % s:
+            raise UserError(f"bundle input {width}x{height} is not a multiple of stride {s}; rebuild the bundle with a valid --imgsz")
+        total += len(level) * (width // s) * (height // s)
+    return total
+
+
+def _dims_match(actual: tuple, expected: tuple, free_batch: bool = True) -> bool:
+    if len(actual) != len(expected):
+        return False
+    for i, (a, e) in enumerate(zip(actual, expected)):
+        if isinstance(a, int):
+            if a != e:
+                return False
+        elif not (free_batch and i == 0):  # a symbolic dimension is only tolerated for the batch
+            return False
+    return True
+
+
+def check_graph_io(runner: Runner, graph: GraphEntry, bundle: Bundle, where: str) -> tuple[tuple, tuple]:
+    """The graph's input/output against bundle.json; returns (input shape, output shape) as bundle.json says."""
+    info = bundle.info
+    w, h, b = info.input.width, info.input.height, graph.batch
+    if graph.input_format == "uint8_nhwc":
+        in_shape, in_dtype = (b, h, w, 3), np.dtype(np.uint8)
+    else:
+        in_shape, in_dtype = (b, 3, h, w), np.dtype(np.float32)
+    rows = expected_anchor_count(w, h, info.model.strides, info.model.anchors_px)
+    out_shape = (b, rows, 5 + info.model.nc)
+
+    def fail(what: str, spec: TensorSpec | None, want: str):
+        got = spec.describe() if spec is not None else "none"
+        raise UserError(f"{where}: {what} is {got} but bundle.json says {want}; the graph and bundle.json disagree: rebuild the bundle")
+
+    ins = runner.inputs
+    if len(ins) != 1:
+        raise UserError(f"{where}: the graph has {len(ins)} inputs ({', '.join(s.name for s in ins)}), expected one; rebuild the bundle")
+    want_in = f"{graph.input_name} {in_dtype.name}[{'x'.join(map(str, in_shape))}] ({graph.input_format})"
+    spec = ins[0]
+    if spec.name != graph.input_name or spec.dtype != in_dtype or not _dims_match(spec.shape, in_shape):
+        fail("input", spec, want_in)
+    outs = {s.name: s for s in runner.outputs}
+    want_out = f"{graph.output_name} float32[{'x'.join(map(str, out_shape))}]"
+    spec = outs.get(graph.output_name)
+    if spec is None:
+        raise UserError(
+            f"{where}: the graph has no output {graph.output_name!r} (it has: {', '.join(outs)}); rebuild the bundle"
+        )
+    # Symbolic output dimensions (shape inference stopped short) are proven by the warm-up run instead.
+    if spec.dtype != np.float32 or len(spec.shape) != 3 or any(
+        isinstance(d, int) and d != e for d, e in zip(spec.shape, out_shape)
+    ):
+        fail("output", spec, want_out)
+    return in_shape, out_shape
+
+
+def _threshold_array(bundle: Bundle, thresholds) -> np.ndarray:
+    names = bundle.names
+    if thresholds is None:
+        return bundle.threshold_array()
+    if isinstance(thresholds, (int, float)):
+        t = np.full(len(names), float(thresholds), np.float32)
+    elif isinstance(thresholds, Mapping):
+        unknown = sorted(set(thresholds) - set(names))
+        if unknown:
+            raise UserError(f"thresholds for unknown classes {unknown}; the bundle's classes are {names}")
+        base = bundle.threshold_array()
+        t = np.array([thresholds.get(n, base[i]) for i, n in enumerate(names)], np.float32)
+    else:
+        t = np.asarray(thresholds, dtype=np.float32).reshape(-1)
+        if t.shape[0] != len(names):
+            raise UserError(f"thresholds has {t.shape[0]} values, the bundle has {len(names)} classes")
+    if not np.all((t >= 0) & (t <= 1)):
+        raise UserError(f"thresholds must be in [0, 1], got {t.tolist()}")
+    return t.astype(np.float32)
+
+
+class Detector:
+    """One bundle graph, one session, preallocated buffers; see the module docstring."""
+
+    def __init__(
+        self,
+        bundle_dir: str | os.PathLike,
+        target: str = "cpu",
+        providers: Sequence | None = None,
+        threads: int | None = None,
+        *,
+        spinning: bool = False,
+        allow_fallback: bool = False,
+        backend: str = "ort",
+        engine: str | os.PathLike | None = None,
+        trt_fp16: bool = True,
+        trt_int8: bool | None = None,
+        trt_cache_dir: str | os.PathLike | None = None,
+        trt_workspace_gb: float | None = None,
+        device_id: int = 0,
+        thresholds=None,
+        iou: float | None = None,
+        max_det: int | None = None,
+        multi_label: bool = False,
+        max_candidates: int = 30000,
+        optimization: str = "all",
+        verify: bool = True,
+        warmup: bool = True,
+    ):
+        if target not in TARGETS:
+            raise UserError(f"unknown detector target {target!r}; use one of {', '.join(TARGETS)}")
+        self.bundle = load_bundle(bundle_dir, verify=verify)
+        graph_target, default_providers = TARGETS[target]
+        self.target = target
+        if target == "cuda" and not any(g.target == "reference" for g in self.bundle.info.graphs.values()):
+            graph_target = "cpu"
+        self.graph = self.bundle.graph(graph_target)
+        info = self.bundle.info
+        self.graph_path = self.bundle.path(self.graph)
+        where = f"{self.bundle.root}/bundle.json: graphs: {self.graph.file}"
+
+        if backend == "ort":
+            trt = TensorRTOptions(
+                fp16=trt_fp16,
+                int8=(self.graph.precision == "int8") if trt_int8 is None else bool(trt_int8),
+                cache_dir=None if trt_cache_dir is None else str(trt_cache_dir),
+                workspace_gb=trt_workspace_gb,
+                device_id=device_id,
+            )
+            loader = OrtSessionLoader(
+                self.graph_path,
+                providers if providers is not None else default_providers,
+                threads=threads,
+                spinning=spinning,
+                optimization=optimization,
+                allow_fallback=allow_fallback,
+                tensorrt=trt,
+                device_id=device_id,
+            )
+        elif backend == "tensorrt":
+            from edge.backends.tensorrt import TensorRTLoader
+
+            if engine is None:
+                engine = self.bundle.root / "tensorrt" / (os.path.splitext(os.path.basename(self.graph.file))[0] + ".engine")
+            loader = TensorRTLoader(engine, device_id=device_id)
+        else:
+            raise UserError(f"unknown detector backend {backend!r}; use 'ort' (onnxruntime) or 'tensorrt' (native engine)")
+        self.runner: Runner = loader()
+        self.input_shape, self.output_shape = check_graph_io(self.runner, self.graph, self.bundle, where)
+
+        self.names: tuple[str, ...] = tuple(self.bundle.names)
+        self.nc = info.model.nc
+        self.width, self.height = info.input.width, info.input.height
+        self.batch = self.graph.batch
+        self.thresholds = _threshold_array(self.bundle, thresholds)
+        self.iou = float(info.nms.iou if iou is None else iou)
+        self.max_det = int(info.nms.max_det if max_det is None else max_det)
+        if not 0.0 < self.iou <= 1.0 or self.max_det < 1 or max_candidates < 1:
+            raise UserError(f"iou must be in (0, 1] and max_det, max_candidates >= 1; got {self.iou}, {self.max_det}, {max_candidates}")
+        self.multi_label = bool(multi_label)
+        self.max_candidates = int(max_candidates)
+        self.pre = Preprocessor(
+            self.width,
+            self.height,
+            self.batch,
+            self.graph.input_format,
+            self.graph.channels,
+            info.input.pad_value,
+            info.input.interpolation,
+        )
+        self._pad = None  # raw(): a zeroed chunk for padding, made on first need
+        self.stats = DetectorStats()
+        self.last_timing: dict[str, float] = {}
+        if warmup:  # first run allocates onnxruntime's arena; also proves the output shape
+            self._run(self.pre.buffer)
+        log.info(
+            "detector: %s (%s, %s %s, batch %d, %dx%d) on %s",
+            self.graph.file,
+            self.graph.precision,
+            self.graph.input_format,
+            self.graph.channels,
+            self.batch,
+            self.width,
+            self.height,
+            self.runner.name,
+        )
+
+    # ------------------------------------------------------------------ public API
+
+    @property
+    def providers(self) -> list[str]:
+        return self.runner.providers
+
+    def __call__(self, frames, skip_bad: bool = False) -> list[Detections | None]:
+        return self.detect(frames, skip_bad=skip_bad)
+
+    def detect(self, frames, skip_bad: bool = False) -> list[Detections | None]:
+        """Detections for each frame (``Frame`` or (H, W, 3) uint8 BGR array), in order.
+
+        A bad frame raises a one-line :class:`FrameError`, or with ``skip_bad`` gives ``None`` in its
+        place and counts in ``stats.rejected`` (the daemon's hot loop never dies of one frame).
+        """
+        if isinstance(frames, (Frame, np.ndarray)) or frames is None:
+            frames = [frames]
+        results: list[Detections | None] = [None] * len(frames)
+        good: list[tuple[int, Frame, np.ndarray]] = []
+        for i, f in enumerate(frames):
+            try:
+                frame = f if isinstance(f, Frame) else Frame("", f)
+                where = f"frame {i}" + (f" (camera {frame.camera!r}, seq {frame.seq})" if frame.camera else "")
+                good.append((i, frame, check_image(frame.image, where)))
+            except FrameError:
+                if not skip_bad:
+                    raise
+                self.stats.rejected += 1
+                log.debug("rejected frame %d", i, exc_info=True)
+        pre = infer = post = pre_cpu = post_cpu = 0.0
+        clock, cpu = time.perf_counter, time.thread_time
+        for start in range(0, len(good), self.batch):
+            chunk = good[start : start + self.batch]
+            t0, c0 = clock(), cpu()
+            geoms = [self.pre.put(slot, img) for slot, (_, _, img) in enumerate(chunk)]
+            t1, c1 = clock(), cpu()
+            out = self._run(self.pre.buffer)
+            t2, c2 = clock(), cpu()
+            for slot, (i, frame, _) in enumerate(chunk):
+                boxes, scores, classes = self._post(out[slot], geoms[slot])
+                results[i] = Detections(frame.camera, frame.stamp, boxes, scores, classes, frame, self.names)
+            t3, c3 = clock(), cpu()
+            pre, infer, post = pre + t1 - t0, infer + t2 - t1, post + t3 - t2
+            pre_cpu, post_cpu = pre_cpu + c1 - c0, post_cpu + c3 - c2
+        self.stats.frames += len(good)
+        self.stats.pre_s += pre
+        self.stats.infer_s += infer
+        self.stats.post_s += post
+        # wall time per stage, and this thread's CPU time for pre/post (robust on a shared, busy machine)
+        self.last_timing = {
+            "frames": len(good),
+            "pre_ms": 1e3 * pre,
+            "infer_ms": 1e3 * infer,
+            "post_ms": 1e3 * post,
+            "pre_cpu_ms": 1e3 * pre_cpu,
+            "post_cpu_ms": 1e3 * post_cpu,
+        }
+        return results
+
+    def raw(self, batch: np.ndarray) -> np.ndarray:
+        """Run the graph on an (N, ...) tensor already in its input format; returns (N, rows, 5 + nc).
+
+        N may be anything >= 1: it is split into the graph's static batch, the last chunk padded.
+        """
+        spec = self.input_shape
+        x = np.asarray(batch)
+        if x.ndim == len(spec) - 1:
+            x = x[None]
+        if x.shape[1:] != spec[1:] or x.dtype != np.dtype(self._in_dtype) or x.shape[0] < 1:
+            raise FrameError(
+                f"raw(): batch is {x.dtype}{list(x.shape)}, the graph takes {np.dtype(self._in_dtype).name}[N, {', '.join(map(str, spec[1:]))}]"
+            )
+        n, b = x.shape[0], self.batch
+        outs = []
+        for start in range(0, n, b):
+            part = x[start : start + b]
+            if part.shape[0] < b:
+                if self._pad is None:
+                    self._pad = np.zeros(spec, self._in_dtype)
+                self._pad[: part.shape[0]] = part
+                part = self._pad
+            outs.append(self._run(np.ascontiguousarray(part))[: min(b, n - start)])
+        return outs[0] if len(outs) == 1 else np.concatenate(outs, axis=0)
+
+    def preprocess(self, images) -> tuple[np.ndarray, list[Letterbox]]:
+        """The graph input for any number of images: ((N, ...) copy in the graph's format, geometries)."""
+        if isinstance(images, np.ndarray) and images.ndim == 3:
+            images = [images]
+        tensors, geoms = [], []
+        for start in range(0, len(images), self.batch):
+            chunk = images[start : start + self.batch]
+            buf, g = self.pre([check_image(im, f"image {start + i}") for i, im in enumerate(chunk)])
+            tensors.append(buf[: len(chunk)].copy())
+            geoms += g
+        return np.concatenate(tensors, axis=0), geoms
+
+    def postprocess(self, output: np.ndarray, geometry: Letterbox | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """One image's (rows, 5 + nc) output -> (boxes xyxy source px, scores, classes)."""
+        return self._post(output, geometry)
+
+    def describe(self) -> dict:
+        return {
+            "bundle": str(self.bundle.root),
+            "graph": self.graph.file,
+            "target": self.target,
+            "precision": self.graph.precision,
+            "input_format": self.graph.input_format,
+            "channels": self.graph.channels,
+            "batch": self.batch,
+            "input": [self.width, self.height],
+            "backend": self.runner.name,
+            "providers": self.providers,
+            "thresholds": dict(zip(self.names, self.thresholds.tolist())),
+            "iou": self.iou,
+            "max_det": self.max_det,
+        }
+
+    def close(self) -> None:
+        self.runner.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+        return False
+
+    # ------------------------------------------------------------------ internals
+
+    @property
+    def _in_dtype(self):
+        return np.uint8 if self.graph.input_format == "uint8_nhwc" else np.float32
+
+    def _run(self, x: np.ndarray) -> np.ndarray:
+        out = self.runner.run(x)
+        self.stats.batches += 1
+        if out.shape != self.output_shape:
+            raise UserError(
+                f"{self.graph_path}: the graph returned {list(out.shape)}, bundle.json implies {list(self.output_shape)} "
+                "(batch, rows = anchors x grid cells, 5 + nc); rebuild the bundle"
+            )
+        return out
+
+    def _post(self, output: np.ndarray, geometry: Letterbox | None):
+        return postprocess(
+            output,
+            self.thresholds,
+            geometry,
+            iou=self.iou,
+            max_det=self.max_det,
+            multi_label=self.multi_label,
+            max_candidates=self.max_candidates,
+        )
