@@ -1,0 +1,388 @@
+"""Frame sharpness (variance of the Laplacian of the luma) and brightness (mean luma), in one pass.
+
+The image selector of the paper ranks every camera frame by the variance of its 3x3 Laplacian
+and infers only the sharpest frame of each camera's window; the comms filter keeps the
+brightest frame too. Both numbers come out of one fused numba loop that reads each pixel once:
+
+* luma exactly as ``cv2.cvtColor(..., COLOR_BGR2GRAY)`` computes it for uint8 (OpenCV's
+  fixed point: ``Y = (3735 B + 19235 G + 9798 R + 16384) >> 15``), into a three-row ring;
+* the Laplacian with OpenCV's ``ksize=1`` kernel ``[0 1 0; 1 -4 1; 0 1 0]`` and
+  ``BORDER_REFLECT_101`` (``cv2.Laplacian``'s default), in int16;
+* its sum and sum of squares in int32 per row segment (at most 2048 pixels, so no overflow)
+  and int64 per frame, so the variance is exact integer arithmetic until one final division.
+
+``mode="full"`` equals ``cv2.Laplacian(gray, cv2.CV_64F).var()`` to float64 rounding (about
+1e-15 relative) and the mean equals ``gray.mean()``. ``mode="fast"`` is the cheap mode: the same
+full-resolution Laplacian evaluated on bands of 8 consecutive rows out of every 16 (interior rows
+only; 10 luma rows are computed per band), so it costs a bit more than half. It estimates the
+same statistic from a subsample of rows (no rescaling: its values are comparable with the full
+mode's); tests/edge/test_sharpness.py checks that it ranks real photographs blurred by motion and
+defocus kernels plus noise like the full mode (Spearman >= 0.99 per photograph and pooled).
+Evaluating the Laplacian on a half-resolution image is *not* such a mode: it ranks the same
+photographs with a Spearman coefficient as low as 0.6.
+
+The kernels are ``nogil``: camera threads score frames while inference runs.
+
+Accepted images (all uint8, any size >= 3x3): ``gray``/``y`` (H, W) or (H, W, 1); ``bgr``/``rgb``
+(H, W, 3); ``bgra``/``rgba`` (H, W, 4). ``layout="auto"`` takes 2-D as gray, 3 channels as BGR
+and 4 as BGRA (OpenCV's convention). C-contiguous buffers are read in place; other strides are
+copied first. YUV buffers: :func:`y_plane` returns the Y plane of NV12, NV21, I420, YV12 (a
+view) and YUYV, UYVY (a strided view, copied when scored). Anything else raises
+:class:`BadFrame` (a ``ValueError``) with a one-line reason, which the frame window counts.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numba
+import numpy as np
+
+__all__ = [
+    "BadFrame",
+    "FrameStats",
+    "LAYOUTS",
+    "MODES",
+    "frame_stats",
+    "laplacian_variance",
+    "luma",
+    "y_plane",
+]
+
+# OpenCV's fixed-point BGR->gray coefficients for 8-bit images (shift 15, round half up):
+# verified over all 2**24 colours against cv2.cvtColor in the tests.
+_CB, _CG, _CR = 3735, 19235, 9798
+_SHIFT_ROUND = 16384
+# Row segments of at most this many pixels keep int32 sums exact: 2048 * (4*255)**2 < 2**31.
+_SEG = 2048
+
+LAYOUTS = ("auto", "bgr", "rgb", "bgra", "rgba", "gray", "y")
+_CHANNELS = {"bgr": 3, "rgb": 3, "bgra": 4, "rgba": 4, "gray": 1, "y": 1}
+
+
+class BadFrame(ValueError):
+    """A frame that cannot be scored. ``reason`` is a short key for counters: ``none``, ``type``,
+    ``dtype``, ``shape``, ``layout``, ``size`` or ``yuv``; the message says what and what to do."""
+
+    def __init__(self, message: str, reason: str = "other"):
+        super().__init__(message)
+        self.reason = reason
+
+
+class FrameStats(NamedTuple):
+    sharpness: float  # variance of the 3x3 Laplacian of the luma
+    brightness: float  # mean luma, 0..255
+
+
+i16 = np.int16
+i32 = np.int32
+
+
+@numba.njit(nogil=True, cache=True, inline="always")
+def _luma_px(p0, p1, p2, w0, w1, w2):
+    return i16(i32(i32(i32(p0) * w0) + i32(i32(p1) * w1) + i32(i32(i32(p2) * w2) + i32(_SHIFT_ROUND))) >> 15)
+
+
+@numba.njit(nogil=True, cache=True, inline="always")
+def _luma_row(src, row, out, width, nch, w0, w1, w2):
+    fr = src[row]
+    step = np.uint64(nch)  # unsigned indices: no wrap-around checks, so LLVM vectorizes
+    for j in range(width):
+        k = np.uint64(j) * step
+        out[j] = _luma_px(fr[k], fr[k + np.uint64(1)], fr[k + np.uint64(2)], w0, w1, w2)
+
+
+@numba.njit(nogil=True, cache=True, inline="always")
+def _lap_border(up, cur, dn, width, acc):
+    # Border columns, BORDER_REFLECT_101: column -1 is column 1, column W is column W-2.
+    last = width - 1
+    lap0 = np.int64(up[0]) + np.int64(dn[0]) + 2 * np.int64(cur[1]) - 4 * np.int64(cur[0])
+    lap1 = np.int64(up[last]) + np.int64(dn[last]) + 2 * np.int64(cur[last - 1]) - 4 * np.int64(cur[last])
+    acc[0] += lap0 + lap1
+    acc[1] += lap0 * lap0 + lap1 * lap1
+    acc[2] += np.int64(cur[0]) + np.int64(cur[last])
+
+
+@numba.njit(nogil=True, cache=True, inline="always")
+def _lap_row(up, cur, dn, width, acc):
+    """Accumulate the Laplacian sum, sum of squares and luma sum of one row into acc (int64[3])."""
+    # Interior columns, in segments short enough for exact int32 sums. Slices make every index
+    # provably non-negative, which lets LLVM vectorize (no wrap-around checks).
+    for j0 in range(1, width - 1, _SEG):
+        j1 = min(j0 + _SEG, width - 1)
+        u = up[j0:j1]
+        d = dn[j0:j1]
+        cl = cur[j0 - 1 : j1 - 1]
+        cc = cur[j0:j1]
+        cr = cur[j0 + 1 : j1 + 1]
+        s = i32(0)
+        ss = i32(0)
+        sy = i32(0)
+        for k in range(j1 - j0):
+            c = cc[k]
+            lap = i16(i16(i16(u[k] + d[k]) + i16(cl[k] + cr[k])) - i16(c * i16(4)))
+            s = i32(s + i32(lap))
+            ss = i32(ss + i32(i32(lap) * i32(lap)))
+            sy = i32(sy + i32(c))
+        acc[0] += s
+        acc[1] += ss
+        acc[2] += sy
+    _lap_border(up, cur, dn, width, acc)
+
+
+@numba.njit(nogil=True, cache=True, inline="always")
+def _lap_row_fused(up, cur, dn, src, r_dn, width, nch, w0, w1, w2, acc):
+    """As _lap_row, computing the luma of the row below (image row r_dn) into dn on the way."""
+    fr = src[r_dn]
+    step = np.uint64(nch)
+    last = np.uint64(width - 1)
+    dn[0] = _luma_px(fr[0], fr[1], fr[2], w0, w1, w2)
+    dn[width - 1] = _luma_px(fr[last * step], fr[last * step + np.uint64(1)], fr[last * step + np.uint64(2)], w0, w1, w2)
+    if width - 2 <= _SEG:
+        # One segment (frames up to 2050 pixels wide): plain indices from the constant 1.
+        s = i32(0)
+        ss = i32(0)
+        sy = i32(0)
+        for j in range(1, width - 1):
+            dj = _luma_px(fr[nch * j], fr[nch * j + 1], fr[nch * j + 2], w0, w1, w2)
+            dn[j] = dj
+            c = cur[j]
+            lap = i16(i16(i16(up[j] + dj) + i16(cur[j - 1] + cur[j + 1])) - i16(c * i16(4)))
+            s = i32(s + i32(lap))
+            ss = i32(ss + i32(i32(lap) * i32(lap)))
+            sy = i32(sy + i32(c))
+        acc[0] += s
+        acc[1] += ss
+        acc[2] += sy
+        _lap_border(up, cur, dn, width, acc)
+        return
+    for j0 in range(1, width - 1, _SEG):
+        j1 = min(j0 + _SEG, width - 1)
+        u = up[j0:j1]
+        d = dn[j0:j1]
+        cl = cur[j0 - 1 : j1 - 1]
+        cc = cur[j0:j1]
+        cr = cur[j0 + 1 : j1 + 1]
+        px = fr[nch * j0 : nch * j1]
+        s = i32(0)
+        ss = i32(0)
+        sy = i32(0)
+        for k in range(j1 - j0):
+            dk = _luma_px(px[nch * k], px[nch * k + 1], px[nch * k + 2], w0, w1, w2)
+            d[k] = dk
+            c = cc[k]
+            lap = i16(i16(i16(u[k] + dk) + i16(cl[k] + cr[k])) - i16(c * i16(4)))
+            s = i32(s + i32(lap))
+            ss = i32(ss + i32(i32(lap) * i32(lap)))
+            sy = i32(sy + i32(c))
+        acc[0] += s
+        acc[1] += ss
+        acc[2] += sy
+    _lap_border(up, cur, dn, width, acc)
+
+
+@numba.njit(nogil=True, cache=True, inline="always")
+def _ensure_row(src, r, ring, tag, width, nch, w0, w1, w2):
+    """Make sure ring slot r % 3 holds the luma of image row r (each row is computed once)."""
+    slot = r % 3
+    if tag[slot] != r:
+        _luma_row(src, r, ring[slot], width, nch, w0, w1, w2)
+        tag[slot] = r
+    return ring[slot]
+
+
+@numba.njit(nogil=True, cache=True, inline="always")
+def _finish(acc, n):
+    mean = acc[0] / n
+    var = acc[1] / n - mean * mean
+    return max(var, 0.0), acc[2] / n
+
+
+@numba.njit(nogil=True, cache=True, inline="always")
+def _stats(src, height, width, nch, w0, w1, w2, band, period):
+    """Colour body: src is (H, W*nch) uint8 C-contiguous, luma goes through a three-row ring.
+
+    band == 0: every row, borders reflected (exact). Otherwise rows 1 + m*period + (0..band-1).
+    """
+    ring = np.empty((3, width), np.int16)
+    tag = np.full(3, -1, np.int64)  # which image row each ring slot holds
+    acc = np.zeros(3, np.int64)
+    n_rows = 0
+    for start in range(0 if band == 0 else 1, height - 1 if band else height, period):
+        for i in range(start, min(start + max(band, 1), height - (1 if band else 0))):
+            # BORDER_REFLECT_101: row -1 is row 1, row H is row H-2.
+            r_up = i - 1 if i > 0 else 1
+            r_dn = i + 1 if i < height - 1 else height - 2
+            up = _ensure_row(src, r_up, ring, tag, width, nch, w0, w1, w2)
+            cur = _ensure_row(src, i, ring, tag, width, nch, w0, w1, w2)
+            slot = r_dn % 3
+            if tag[slot] == r_dn:
+                _lap_row(up, cur, ring[slot], width, acc)
+            else:
+                _lap_row_fused(up, cur, ring[slot], src, r_dn, width, nch, w0, w1, w2, acc)
+                tag[slot] = r_dn
+            n_rows += 1
+    return _finish(acc, n_rows * width)
+
+
+@numba.njit(nogil=True, cache=True)
+def _stats_gray(src, band, period):
+    """Gray / Y body: the rows of src are the luma, read in place."""
+    height, width = src.shape
+    acc = np.zeros(3, np.int64)
+    n_rows = 0
+    for start in range(0 if band == 0 else 1, height - 1 if band else height, period):
+        for i in range(start, min(start + max(band, 1), height - (1 if band else 0))):
+            r_up = i - 1 if i > 0 else 1
+            r_dn = i + 1 if i < height - 1 else height - 2
+            _lap_row(src[r_up], src[i], src[r_dn], width, acc)
+            n_rows += 1
+    return _finish(acc, n_rows * width)
+
+
+# One kernel per channel order with the weights as literals: LLVM then packs the products into
+# VNNI dot products (runtime weights cost twice the time).
+@numba.njit(nogil=True, cache=True)
+def _stats_bgr(src, width, band, period):
+    return _stats(src, src.shape[0], width, 3, i32(_CB), i32(_CG), i32(_CR), band, period)
+
+
+@numba.njit(nogil=True, cache=True)
+def _stats_rgb(src, width, band, period):
+    return _stats(src, src.shape[0], width, 3, i32(_CR), i32(_CG), i32(_CB), band, period)
+
+
+@numba.njit(nogil=True, cache=True)
+def _stats_bgra(src, width, band, period):
+    return _stats(src, src.shape[0], width, 4, i32(_CB), i32(_CG), i32(_CR), band, period)
+
+
+@numba.njit(nogil=True, cache=True)
+def _stats_rgba(src, width, band, period):
+    return _stats(src, src.shape[0], width, 4, i32(_CR), i32(_CG), i32(_CB), band, period)
+
+
+@numba.njit(nogil=True, cache=True)
+def _luma_rows(src, width, nch, w0, w1, w2, out):
+    for r in range(src.shape[0]):
+        _luma_row(src, r, out[r], width, nch, i32(w0), i32(w1), i32(w2))
+
+
+_KERNELS = {"bgr": _stats_bgr, "rgb": _stats_rgb, "bgra": _stats_bgra, "rgba": _stats_rgba}
+
+
+def _check(image, layout: str):
+    """Validate and normalise: returns (2-D C-contiguous uint8 rows, width, layout)."""
+    if image is None:
+        raise BadFrame("no image (None)", "none")
+    if not isinstance(image, np.ndarray):
+        raise BadFrame(f"image is a {type(image).__name__}, expected a numpy uint8 array", "type")
+    if image.dtype != np.uint8:
+        raise BadFrame(f"image dtype is {image.dtype}, expected uint8", "dtype")
+    if layout not in LAYOUTS:
+        raise BadFrame(f"unknown layout {layout!r}; expected one of {', '.join(LAYOUTS)}", "layout")
+    if image.ndim == 3 and image.shape[2] == 1:
+        image = image[:, :, 0]
+    if image.ndim == 2:
+        nch = 1
+    elif image.ndim == 3 and image.shape[2] in (3, 4):
+        nch = image.shape[2]
+    else:
+        raise BadFrame(f"image shape {image.shape}: expected (H, W), (H, W, 1), (H, W, 3) or (H, W, 4)", "shape")
+    if layout == "auto":
+        layout = {1: "gray", 3: "bgr", 4: "bgra"}[nch]
+    if _CHANNELS[layout] != nch:
+        raise BadFrame(f"layout {layout!r} needs {_CHANNELS[layout]} channel(s), image has {nch} (shape {image.shape})", "layout")
+    h, w = image.shape[:2]
+    if h < 3 or w < 3:
+        raise BadFrame(f"image {w}x{h} is too small: sharpness needs at least 3x3 pixels", "size")
+    if not image.flags.c_contiguous:
+        image = np.ascontiguousarray(image)
+    if nch == 1:
+        return image, w, "gray"
+    return image.reshape(h, w * nch), w, layout
+
+
+MODES = ("full", "fast")
+# The fast mode's row sample: bands of 8 consecutive rows every 16 rows (10 luma rows computed
+# per 8 Laplacian rows). Chosen on the ranking test (tests/edge/test_sharpness.py): single rows
+# every k-th row and half-resolution images rank real blurred photographs worse at equal cost.
+FAST_BAND, FAST_PERIOD = 8, 16
+
+
+def _sample(mode) -> tuple[int, int]:
+    if mode == "full":
+        return 0, 1
+    if mode == "fast":
+        return FAST_BAND, FAST_PERIOD
+    if isinstance(mode, tuple) and len(mode) == 2 and all(isinstance(v, (int, np.integer)) for v in mode):
+        band, period = int(mode[0]), int(mode[1])
+        if 1 <= band <= period:
+            return band, period
+    raise ValueError(f"mode must be 'full', 'fast' or (band, period) with 1 <= band <= period, got {mode!r}")
+
+
+def frame_stats(image, layout: str = "auto", mode="full") -> FrameStats:
+    """Sharpness (variance of the Laplacian of the luma) and brightness (mean luma) in one pass.
+
+    ``mode="full"`` is exact: equals ``cv2.Laplacian(gray, cv2.CV_64F).var()`` and ``gray.mean()``.
+    ``mode="fast"`` evaluates the same full-resolution Laplacian on bands of 8 rows out of every
+    16 (interior rows only) and so costs a bit more than half; ``(band, period)`` picks another
+    sample. Raises :class:`BadFrame` for an image it cannot score.
+    """
+    band, period = _sample(mode)
+    src, w, layout = _check(image, layout)
+    if layout == "gray":
+        var, mean = _stats_gray(src, band, period)
+    else:
+        var, mean = _KERNELS[layout](src, w, band, period)
+    return FrameStats(float(var), float(mean))
+
+
+def laplacian_variance(image, layout: str = "auto", mode="full") -> float:
+    """The variance of the 3x3 Laplacian of the luma (see :func:`frame_stats`)."""
+    return frame_stats(image, layout, mode).sharpness
+
+
+def luma(image, layout: str = "auto") -> np.ndarray:
+    """The (H, W) uint8 luma, bit-exact with ``cv2.cvtColor(image, COLOR_BGR2GRAY)`` (or RGB2GRAY...)."""
+    src, w, layout = _check(image, layout)
+    if layout == "gray":
+        return src
+    w0, w1, w2 = (_CB, _CG, _CR) if layout.startswith("bgr") else (_CR, _CG, _CB)
+    out = np.empty((src.shape[0], w), np.int16)
+    _luma_rows(src, w, len(layout), w0, w1, w2, out)
+    return out.astype(np.uint8)
+
+
+_YUV_FORMATS = ("nv12", "nv21", "i420", "yv12", "yuyv", "uyvy")
+
+
+def y_plane(buffer, width: int, height: int, fmt: str = "nv12") -> np.ndarray:
+    """The Y (luma) plane of a YUV frame, as an (H, W) uint8 view of ``buffer``.
+
+    ``buffer`` is the raw frame as a uint8 array of any shape with ``buffer.size`` bytes:
+    planar 4:2:0 (``nv12``, ``nv21``, ``i420``, ``yv12``: the Y plane is the first
+    ``width*height`` bytes, rows unpadded) or packed 4:2:2 (``yuyv``/``yuy2``-order, ``uyvy``:
+    ``2*width*height`` bytes, Y is every other byte: a strided view, copied when scored).
+    Raises :class:`BadFrame` if the buffer has the wrong size or type.
+    """
+    if buffer is None or not isinstance(buffer, np.ndarray) or buffer.dtype != np.uint8:
+        raise BadFrame(f"YUV buffer must be a uint8 numpy array, got {type(buffer).__name__}", "yuv")
+    if fmt not in _YUV_FORMATS:
+        raise BadFrame(f"unknown YUV format {fmt!r}; expected one of {', '.join(_YUV_FORMATS)}", "yuv")
+    width, height = int(width), int(height)
+    if width < 1 or height < 1:
+        raise BadFrame(f"YUV frame size {width}x{height} must be positive", "yuv")
+    flat = buffer.reshape(-1) if buffer.flags.c_contiguous else np.ascontiguousarray(buffer).reshape(-1)
+    if fmt in ("yuyv", "uyvy"):
+        need = 2 * width * height
+        if flat.size != need:
+            raise BadFrame(f"{fmt} {width}x{height} needs {need} bytes, buffer has {flat.size}", "yuv")
+        return flat.reshape(height, width, 2)[:, :, 0 if fmt == "yuyv" else 1]
+    if width % 2 or height % 2:
+        raise BadFrame(f"{fmt} needs an even width and height, got {width}x{height}", "yuv")
+    need = width * height * 3 // 2
+    if flat.size != need:
+        raise BadFrame(f"{fmt} {width}x{height} needs {need} bytes, buffer has {flat.size}", "yuv")
+    return flat[: width * height].reshape(height, width)
