@@ -239,6 +239,7 @@ def write_bundle_json(root: str | os.PathLike, data: dict[str, Any]) -> BundleIn
             f.write(text)
             f.flush()
             os.fsync(f.fileno())
+        os.chmod(tmp, 0o644)  # mkstemp makes it 0600; a bundle is read by other users (the daemon's)
         os.replace(tmp, root / BUNDLE_FILE)
     except BaseException:
         if os.path.exists(tmp):

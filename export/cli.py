@@ -6,6 +6,8 @@ COMMANDS = {
     "build": ("export.build", "build a deployment bundle from a checkpoint"),
     "lint": ("export.lint", "check an ONNX graph against TensorRT's rules"),
     "verify": ("export.verify", "re-check a bundle's hashes and schema and run each graph"),
+    "engine": ("export.engine", "build a TensorRT engine from a bundle (needs the tensorrt package)"),
+    "speed": ("export.speed", "side-by-side CPU latency of the export's graph variants (random weights)"),
 }
 
 

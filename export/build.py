@@ -1,0 +1,550 @@
+"""``edge-export build``: a checkpoint in, a verified deployment bundle out.
+
+Stages (each optional, in this order): load -> channel pruning -> recovery fine-tune -> SiLU->ReLU
+-> recovery fine-tune -> FP32 ONNX -> INT8 (MinMax) for ``cpu`` and ``tensorrt``. With ``--data``
+every stage is evaluated (mAP50, mAP50-95); ``--max-drop`` fails the build when a deliverable stage
+lost more mAP50 points than allowed. Everything is written into a temporary folder beside
+``--out`` and renamed at the end: a build that fails leaves nothing at ``--out``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from calib.errors import UserError
+
+log = logging.getLogger("export.build")
+
+DEFAULT_IMGSZ = (1280, 768)
+
+
+# --------------------------------------------------------------------------------------------------
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("weights", metavar="WEIGHTS", help="checkpoint: upstream .pt, project checkpoint, or a state_dict (with --cfg/--nc)")
+    p.add_argument("--out", required=True, metavar="DIR", help="bundle folder to create (must not exist)")
+    p.add_argument("--cfg", metavar="NAME", help="model config for a bare state_dict (yolov5n ... yolov5x6 or a YAML)")
+    p.add_argument("--nc", type=int, metavar="N", help="number of classes for a bare state_dict")
+    p.add_argument("--imgsz", type=int, nargs=2, metavar=("W", "H"), default=list(DEFAULT_IMGSZ),
+                   help="static network input, multiples of the largest stride (default 1280 768)")
+    g = p.add_argument_group("pruning")
+    mx = g.add_mutually_exclusive_group()
+    mx.add_argument("--prune-size", type=float, metavar="R", help="remove this fraction of the parameters (e.g. 0.225)")
+    mx.add_argument("--prune-macs", type=float, metavar="R", help="remove this fraction of the MACs")
+    g.add_argument("--round-to", type=int, default=32, metavar="K", help="pruned channel counts are multiples of K (default 32)")
+    g.add_argument("--importance", choices=["l2", "bn"], default="l2", help="channel importance: l2 weight norm (default) or bn scale")
+    p.add_argument("--relu", action="store_true", help="replace SiLU with ReLU everywhere")
+    t = p.add_argument_group("evaluation and recovery fine-tune")
+    t.add_argument("--data", metavar="DATA.yaml", help="dataset: evaluate every stage on its val split, fine-tune on its train split")
+    t.add_argument("--epochs", type=int, default=0, metavar="E", help="recovery fine-tune epochs after pruning and after the swap (default 0: none)")
+    t.add_argument("--batch", type=int, default=8, metavar="B", help="fine-tune batch size (default 8)")
+    t.add_argument("--crop", type=int, nargs=2, metavar=("W", "H"), help="fine-tune on native-scale crops of this size (faster on CPUs)")
+    t.add_argument("--lr0", type=float, metavar="LR", help="fine-tune initial learning rate (default: models' default)")
+    t.add_argument("--workers", type=int, default=2, metavar="K", help="data loading threads (default 2)")
+    t.add_argument("--val-images", type=int, metavar="N", help="evaluate on the first N val images only")
+    t.add_argument("--max-drop", type=float, metavar="POINTS", help="fail if a deliverable stage's mAP50 is more than POINTS (x100) below the original's")
+    q = p.add_argument_group("INT8")
+    q.add_argument("--int8", action="store_true", help="also write INT8 graphs (MinMax calibration)")
+    q.add_argument("--calib", metavar="DIR|DATA.yaml", help="calibration images: a folder, or a dataset (its train split)")
+    q.add_argument("--calib-images", type=int, default=64, metavar="N", help="calibration images used, spread over the list (default 64)")
+    q.add_argument("--targets", default="cpu,tensorrt", metavar="LIST", help="INT8 targets: cpu, tensorrt or both (default cpu,tensorrt)")
+    q.add_argument("--int8-first-conv", choices=["auto", "int8", "fp32"], default="auto",
+                   help="precision of the first convolution; auto: measured with --data (else int8) (default auto)")
+    q.add_argument("--int8-detect", choices=["auto", "int8", "int8-float-out", "fp32"], default="auto",
+                   help="Detect output convs: int8, int8 inputs/weights with float outputs, or fp32; auto: measured with --data "
+                        "(else int8-float-out) (default auto)")
+    q.add_argument("--int8-tolerance", type=float, default=0.5, metavar="POINTS",
+                   help="auto precision: the fastest choice whose cpu INT8 mAP50 is within POINTS (x100) of the FP32 graph's (default 0.5)")
+    q.add_argument("--cpu-per-tensor", action="store_true", help="cpu target: per-tensor weight scales (default per-channel)")
+    o = p.add_argument_group("graph")
+    o.add_argument("--image-input", action="store_true", help="graphs take uint8 NHWC letterboxed frames (cast/scale/transpose inside)")
+    o.add_argument("--channels", choices=["rgb", "bgr"], default="rgb", help="channel order the graphs take; bgr folds the swap into the first conv (default rgb)")
+    o.add_argument("--opset", type=int, default=17, help="ONNX opset (>= 17; TensorRT 8.5 reads up to 17) (default 17)")
+    o.add_argument("--trt-version", choices=["8.5", "10"], default="8.5", help="TensorRT rule set for lint and the cache header (default 8.5)")
+    o.add_argument("--workspace-mib", type=int, default=2048, help="TensorRT builder workspace in the build script (default 2048)")
+    o.add_argument("--latency-runs", type=int, default=10, metavar="N", help="timed CPU runs per stage for report.md (0: skip; default 10)")
+    o.add_argument("--threads", type=int, default=2, help="onnxruntime threads for latency and evaluation (default 2)")
+    o.add_argument("--save-checkpoint", action="store_true", help="also write the final torch model as model.pt (project checkpoint)")
+    o.add_argument("--seed", type=int, default=0, help="fine-tune seed (default 0)")
+
+
+def _targets(text: str) -> list[str]:
+    items = [t.strip() for t in text.split(",") if t.strip()]
+    bad = [t for t in items if t not in ("cpu", "tensorrt")]
+    if bad or not items:
+        raise UserError(f"--targets {text!r}: give cpu, tensorrt or cpu,tensorrt")
+    return sorted(set(items), key=items.index)
+
+
+def check_args(args) -> dict:
+    """Every flag combination that cannot work fails here, before any work."""
+    out = Path(args.out)
+    if out.exists():
+        raise UserError(f"--out {out}: already exists; give a new folder (builds never overwrite a bundle)")
+    if not out.parent.exists():
+        raise UserError(f"--out {out}: parent folder {out.parent} does not exist; create it first")
+    w, h = args.imgsz
+    if w <= 0 or h <= 0:
+        raise UserError(f"--imgsz {w} {h}: must be positive")
+    for flag, v in (("--prune-size", args.prune_size), ("--prune-macs", args.prune_macs)):
+        if v is not None and not 0.0 < v < 1.0:
+            raise UserError(f"{flag} {v}: a fraction to remove, must be in (0, 1)")
+    if args.round_to < 1:
+        raise UserError(f"--round-to {args.round_to}: must be >= 1")
+    if args.int8 and not args.calib:
+        raise UserError("--int8 needs calibration images: give --calib DIR or --calib DATA.yaml")
+    if args.calib and not args.int8:
+        raise UserError("--calib is only used with --int8; add --int8 or drop --calib")
+    targets = _targets(args.targets)
+    if args.targets != "cpu,tensorrt" and not args.int8:
+        raise UserError("--targets selects INT8 graphs; add --int8")
+    if args.epochs < 0:
+        raise UserError(f"--epochs {args.epochs}: must be >= 0")
+    if args.epochs and not args.data:
+        raise UserError("--epochs fine-tunes on a dataset: give --data DATA.yaml")
+    if args.epochs and args.prune_size is None and args.prune_macs is None and not args.relu:
+        raise UserError("--epochs fine-tunes after pruning or the ReLU swap: add --prune-size/--prune-macs or --relu")
+    if args.max_drop is not None and not args.data:
+        raise UserError("--max-drop compares mAP between stages: give --data DATA.yaml")
+    if args.max_drop is not None and args.max_drop < 0:
+        raise UserError(f"--max-drop {args.max_drop}: must be >= 0")
+    if args.opset < 17:
+        raise UserError(f"--opset {args.opset}: must be >= 17")
+    if args.channels == "bgr" and not args.image_input:
+        log.info("--channels bgr without --image-input: the float graphs take BGR planes")
+    if args.calib_images < 1:
+        raise UserError(f"--calib-images {args.calib_images}: must be >= 1")
+    if args.val_images is not None and args.val_images < 1:
+        raise UserError(f"--val-images {args.val_images}: must be >= 1")
+    data = None
+    if args.data:
+        from models.data import load_data_config
+
+        data = load_data_config(args.data)
+        data.images("val")
+        if args.epochs:
+            data.images("train")
+    calib = None
+    if args.int8:
+        from export.calibration import list_calibration_images
+
+        calib = list_calibration_images(args.calib, args.calib_images)
+    return {"out": out, "targets": targets, "data": data, "calib": calib}
+
+
+# --------------------------------------------------------------------------------------------------
+class _Stages:
+    def __init__(self, imgsz, threads, runs, data, val_images, workers, work: Path, progress: bool):
+        self.rows: list[dict] = []
+        self.imgsz = imgsz
+        self.threads = threads
+        self.runs = runs
+        self.data = data
+        self.val_images = val_images
+        self.workers = workers
+        self.work = work
+        self.progress = progress
+        self.evals: dict[str, object] = {}
+        self.act = None  # activation of the exported model (graph rows)
+
+    def eval_torch(self, model):
+        from models.evaluate import evaluate
+
+        if self.data is None:
+            return None
+        return evaluate(model, self.data, imgsz=self.imgsz, batch=4, workers=self.workers, thresholds=False,
+                        progress=self.progress, max_images=self.val_images)
+
+    def eval_graph(self, path, input_format, channels, names):
+        from export.report import onnx_predictor
+        from models.evaluate import evaluate
+
+        if self.data is None:
+            return None
+        pred = onnx_predictor(path, input_format, channels, threads=self.threads)
+        return evaluate(pred, self.data, imgsz=self.imgsz, batch=4, workers=self.workers, thresholds=True,
+                        input_format="uint8_nhwc_bgr", progress=self.progress, max_images=self.val_images, names=names)
+
+    def torch_latency(self, model):
+        from export.onnx_export import export_core, prepare_for_export, save_onnx
+        from export.report import latency_ms
+
+        if self.runs <= 0:
+            return None
+        p = self.work / "latency.onnx"
+        save_onnx(export_core(prepare_for_export(model), self.imgsz), p)
+        try:
+            return latency_ms(p, self.runs, self.threads)
+        finally:
+            p.unlink(missing_ok=True)
+
+    def add_torch(self, name: str, model, checked: bool):
+        from export.prune import count_macs, count_params
+
+        t0 = time.time()
+        ev = self.eval_torch(model)
+        row = {
+            "stage": name, "kind": "torch", "act": str(model.act), "params": count_params(model),
+            "gmacs": count_macs(model, self.imgsz) / 1e9, "file": None,
+            "size_mb": count_params(model) * 4 / 1e6,
+            "map50": None if ev is None else float(ev.map50), "map50_95": None if ev is None else float(ev.map),
+            "latency_ms": self.torch_latency(model), "checked": bool(checked),
+        }
+        self.rows.append(row)
+        self.evals[name] = ev
+        log.info("stage %-28s params %s  mAP50 %s  mAP50-95 %s  latency %s ms  (%.0fs)", name, f"{row['params']:,}",
+                 _f4(row["map50"]), _f4(row["map50_95"]), _f1(row["latency_ms"]), time.time() - t0)
+        return row
+
+    def add_graph(self, name: str, path: Path, input_format, channels, names, params, gmacs):
+        from export.report import latency_ms
+
+        t0 = time.time()
+        ev = self.eval_graph(path, input_format, channels, names)
+        row = {
+            "stage": name, "kind": "onnx", "act": self.act, "params": params, "gmacs": gmacs, "file": path.name,
+            "size_mb": path.stat().st_size / 1e6,
+            "map50": None if ev is None else float(ev.map50), "map50_95": None if ev is None else float(ev.map),
+            "latency_ms": latency_ms(path, self.runs, self.threads), "checked": True,
+        }
+        self.rows.append(row)
+        self.evals[name] = ev
+        log.info("stage %-28s %s  %.2f MB  mAP50 %s  mAP50-95 %s  latency %s ms  (%.0fs)", name, path.name, row["size_mb"],
+                 _f4(row["map50"]), _f4(row["map50_95"]), _f1(row["latency_ms"]), time.time() - t0)
+        return row
+
+
+def _f4(v):
+    return "-" if v is None else f"{v:.4f}"
+
+
+def _f1(v):
+    return "-" if v is None else f"{v:.1f}"
+
+
+def _check_drop(stages: _Stages, max_drop: float | None) -> None:
+    if max_drop is None or not stages.rows or stages.rows[0]["map50"] is None:
+        return
+    ref = stages.rows[0]["map50"]
+    for row in stages.rows[1:]:
+        if not row["checked"] or row["map50"] is None:
+            continue
+        drop = 100.0 * (ref - row["map50"])
+        if drop > max_drop:
+            raise UserError(
+                f"stage '{row['stage']}' has mAP50 {row['map50']:.4f}, {drop:.2f} points below the original's {ref:.4f} "
+                f"(--max-drop {max_drop:g}); no bundle written: fine-tune longer (--epochs), prune less, or keep layers in float"
+            )
+
+
+def _losses(rows: list[dict]) -> list[tuple[str, float]]:
+    """mAP50 change of each step, in points."""
+    out = []
+    by = {r["stage"]: r for r in rows}
+    prev = None
+    for r in rows:
+        if r["map50"] is None:
+            continue
+        if r["kind"] == "onnx" and r["stage"] != "FP32 ONNX":
+            base = by.get("FP32 ONNX")
+            if base and base["map50"] is not None:
+                out.append((f"{r['stage']} vs FP32 ONNX", 100.0 * (r["map50"] - base["map50"])))
+            continue
+        if prev is not None:
+            out.append((f"{prev['stage']} -> {r['stage']}", 100.0 * (r["map50"] - prev["map50"])))
+        prev = r
+    if rows and rows[0]["map50"] is not None:
+        for r in rows[1:]:
+            if r["kind"] == "onnx" and r["map50"] is not None and r["stage"] != "FP32 ONNX":
+                out.append((f"original -> {r['stage']} (total)", 100.0 * (r["map50"] - rows[0]["map50"])))
+    return out
+
+
+# fastest first: what a candidate keeps in float costs time on both targets
+_CANDIDATES = [("int8", "int8"), ("int8", "int8-float-out"), ("fp32", "int8-float-out"), ("fp32", "fp32")]
+
+
+def _choose_precision(args, stages: "_Stages", make, work: Path, input_format: str, names, ref_map50):
+    """The INT8 precision (first conv, Detect convs): as given, or with ``auto`` and ``--data`` the
+    fastest candidate whose cpu-graph mAP50 is within ``--int8-tolerance`` points of the FP32 graph's.
+    Returns (Precision, search rows, {target: graph already made})."""
+    from export import quantize as qz
+    from export.onnx_export import save_onnx
+
+    fc, det = args.int8_first_conv, args.int8_detect
+    cands = [c for c in _CANDIDATES if fc in ("auto", c[0]) and det in ("auto", c[1])]
+    if not cands:  # e.g. --int8-detect int8 --int8-first-conv fp32
+        cands = [(fc, det)]
+    if stages.data is None or ref_map50 is None or len(cands) == 1:
+        first = cands[0] if len(cands) == 1 else ("int8" if fc == "auto" else fc, "int8-float-out" if det == "auto" else det)
+        return qz.Precision(*first), [], {}
+    search = []
+    best = None
+    for c in cands:
+        prec = qz.Precision(*c)
+        g = make("cpu", prec)
+        path = work / "candidate.onnx"
+        save_onnx(g, path)
+        ev = stages.eval_graph(path, input_format, args.channels, names)
+        row = {"first_conv": c[0], "detect": c[1], "map50": float(ev.map50), "map50_95": float(ev.map)}
+        search.append(row)
+        log.info("INT8 precision candidate: first conv %s, Detect %s: mAP50 %.4f (FP32 graph %.4f)", c[0], c[1], ev.map50, ref_map50)
+        if best is None or row["map50"] > best[1]["map50"]:
+            best = (prec, row, g)
+        if 100.0 * (ref_map50 - row["map50"]) <= args.int8_tolerance:
+            return prec, search, {"cpu": g} if "cpu" in _targets(args.targets) else {}
+    return best[0], search, {"cpu": best[2]} if "cpu" in _targets(args.targets) else {}
+
+
+def _finetune(model, args, data, work: Path, tag: str):
+    from models.train import train
+
+    for p in model.parameters():  # a model that came out of an EMA has requires_grad off
+        p.requires_grad_(True)
+    kw = {}
+    if args.lr0 is not None:
+        kw["lr0"] = args.lr0
+    res = train(model, data, imgsz=tuple(args.imgsz), epochs=args.epochs, out=work / f"finetune-{tag}", batch=args.batch,
+                crop=tuple(args.crop) if args.crop else None, workers=args.workers, seed=args.seed,
+                final_eval=False, val_images=args.val_images, progress=True,
+                provenance={"stage": f"edge-export recovery fine-tune after {tag}"}, **kw)
+    return res.model
+
+
+def build(args) -> Path:
+    import models
+    from edge.bundle import sha256_file
+    from export import bundle as bw
+    from export import quantize as qz
+    from export import tensorrt as trt
+    from export.activation import swap_to_relu
+    from export.calibration import CalibrationReader, load_letterboxed
+    from export.lint import lint_model
+    from export.onnx_export import attach_image_input, check_imgsz, export_fp32, save_onnx, set_metadata, metadata, tool_version
+    from export.prune import count_macs, count_params, prune_to_target
+    from export.report import cpu_name, render_report
+
+    t_start = time.time()
+    checked = check_args(args)
+    out: Path = checked["out"]
+    data = checked["data"]
+    model = models.load_model(args.weights, cfg=args.cfg, nc=args.nc)
+    imgsz = check_imgsz(model, args.imgsz)
+    if data is not None and data.nc != model.nc:
+        raise UserError(f"--data {args.data}: {data.nc} classes but the model has nc={model.nc}; give the model's dataset")
+    if data is not None:
+        model.names = list(data.names)
+    source_sha = sha256_file(args.weights)
+    original_act = model.act
+
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+    work = Path(tempfile.mkdtemp(prefix="edge-export-work-"))
+    stages = _Stages(imgsz, args.threads, args.latency_runs, data, args.val_images, args.workers, work, progress=True)
+    notes: list[str] = []
+    try:
+        final_is = "original"
+        stages.add_torch("original", model, checked=False)
+        prune_info = None
+        if args.prune_size is not None or args.prune_macs is not None:
+            res = prune_to_target(model, size=args.prune_size, macs=args.prune_macs, round_to=args.round_to,
+                                  importance=args.importance)
+            prune_info = res.as_dict()
+            prune_info["channels"] = res.channels
+            model = res.model
+            stages.add_torch("pruned", model, checked=not args.epochs and not args.relu)
+            if res.achieved - res.target > 0.02:
+                notes.append(f"pruning removed {res.achieved:.1%} of the {res.by} for a target of {res.target:.1%}: "
+                             f"with --round-to {args.round_to} the steps are coarse on this model")
+            if args.epochs:
+                model = _finetune(model, args, data, work, "pruning")
+                stages.add_torch("pruned + fine-tune", model, checked=not args.relu)
+            _check_drop(stages, args.max_drop)
+        n_swapped = 0
+        if args.relu:
+            model, n_swapped = swap_to_relu(model)
+            stages.add_torch("ReLU", model, checked=not args.epochs)
+            if args.epochs:
+                model = _finetune(model, args, data, work, "relu")
+                stages.add_torch("ReLU + fine-tune", model, checked=True)
+            _check_drop(stages, args.max_drop)
+        model.eval()
+        params, gmacs = count_params(model), count_macs(model, imgsz) / 1e9
+        stages.act = str(model.act)
+
+        # ---- FP32 graph --------------------------------------------------------------------------
+        input_format = "uint8_nhwc" if args.image_input else "float32_nchw"
+        fp32_path = tmp / bw.GRAPH_FILES["reference"]
+        exp = export_fp32(model, fp32_path, imgsz, image_input=args.image_input, channels=args.channels, opset=args.opset)
+        core_path = work / "core.onnx"
+        save_onnx(exp["core"], core_path)
+        graphs = {"reference": bw.graph_entry(tmp, "reference", input_format=input_format, channels=args.channels)}
+        stages.add_graph("FP32 ONNX", fp32_path, input_format, args.channels, model.names, params, gmacs)
+        _check_drop(stages, args.max_drop)
+
+        # ---- INT8 --------------------------------------------------------------------------------
+        files: dict[str, str] = {}
+        lint_report = {}
+        int8_choice = None
+        calib_info = None
+        (tmp / "tensorrt").mkdir()
+        engines = []
+        if args.int8:
+            frames, bad = load_letterboxed(checked["calib"], imgsz)
+            calib_info = {"source": str(args.calib), "images": int(len(frames)), "skipped": len(bad), "method": "MinMax",
+                          "letterbox": "edge.letterbox (pad 114, linear)"}
+            reader = CalibrationReader(frames, input_format="float32_nchw", channels=args.channels)
+            cache = work / "ranges.json"
+            op_types = qz.OP_TYPES if model.act == "relu" else qz.OP_TYPES_SILU
+            log.info("calibrating on %d images (MinMax)", len(frames))
+            qz.calibration_cache(core_path, reader, cache, op_types)
+            per_channel = not args.cpu_per_tensor
+
+            def make(target, prec):
+                g = qz.quantize_core(core_path, None, target, cache, prec, op_types=op_types, per_channel_cpu=per_channel)
+                return attach_image_input(g, fold_first_q=(target == "cpu")) if args.image_input else g
+
+            precision, search, made = _choose_precision(args, stages, make, work, input_format, model.names,
+                                                        ref_map50=stages.rows[-1]["map50"])
+            md = metadata(model, imgsz, input_format, args.channels)
+            for target in checked["targets"]:
+                q = made.get(target) or make(target, precision)
+                set_metadata(q, {**md, "quantization": json.dumps(qz.describe(target, precision, len(frames), per_channel))})
+                path = tmp / bw.GRAPH_FILES[target]
+                save_onnx(q, path)
+                from export.onnx_export import full_check
+
+                full_check(path)
+                if target == "tensorrt":
+                    problems = lint_model(q, trt_version=args.trt_version)
+                    if problems:  # our own output must pass our own lint: a bug otherwise
+                        raise AssertionError("the tensorrt graph fails lint: " + "; ".join(map(str, problems[:5])))
+                    lint_report = {"trt_version": args.trt_version, "violations": 0}
+                    engines.append({"name": "tensorrt", "onnx": path.name, "explicit": True, "int8": True})
+                graphs[target] = bw.graph_entry(tmp, target, input_format=input_format, channels=args.channels,
+                                                quantization=qz.describe(target, precision, len(frames), per_channel),
+                                                fp32_layers=qz.fp32_layers(exp["core"], precision))
+                stages.add_graph(f"INT8 {target}", path, input_format, args.channels, model.names, params, gmacs)
+            int8_choice = {"first_conv": precision.first_conv, "detect": precision.detect, "search": search,
+                           "tolerance_points": args.int8_tolerance}
+            if search:
+                notes.append("INT8 precision chosen by measurement (cpu graph mAP50 on the val split): " + "; ".join(
+                    f"first conv {c['first_conv']}, Detect {c['detect']}: {c['map50']:.4f}" for c in search)
+                    + f" -> first conv {precision.first_conv}, Detect {precision.detect}")
+            _check_drop(stages, args.max_drop)
+            # TensorRT implicit-INT8 calibration cache for the FP32 graph, and onnxruntime's tables.
+            ranges = qz.trt_cache_ranges(qz.load_ranges(cache), exp["core"], precision)
+            rename = {"images": "images_nchw"} if args.image_input else {}
+            trt.write_trt_cache(ranges, tmp / "tensorrt" / "fp32.calib", args.trt_version, rename=rename)
+            trt.write_ort_tables(cache, tmp / "tensorrt" / "ort")
+            files["tensorrt_calibration_cache"] = "tensorrt/fp32.calib"
+            for name in ("calibration.json", "calibration.flatbuffers", "calibration.cache"):
+                files[f"ort_{name.replace('.', '_')}"] = f"tensorrt/ort/{name}"
+            engines.append({"name": "reference", "onnx": "fp32.onnx", "explicit": False, "int8": True, "calib": "tensorrt/fp32.calib"})
+        else:
+            engines.append({"name": "reference", "onnx": "fp32.onnx", "explicit": False, "int8": False})
+        trt.write_build_script(tmp / "tensorrt" / "build_engine.sh", engines, args.workspace_mib)
+        files["tensorrt_build_script"] = "tensorrt/build_engine.sh"
+
+        if args.save_checkpoint:
+            models.save_checkpoint(model, tmp / "model.pt", provenance={"source_sha256": source_sha, "built_by": "edge-export build"})
+            files["checkpoint"] = "model.pt"
+
+        # ---- thresholds, report, bundle.json -----------------------------------------------------
+        thr_from = next((k for k in ("cpu", "tensorrt", "reference") if k in graphs), "reference")
+        stage_of = {"cpu": "INT8 cpu", "tensorrt": "INT8 tensorrt", "reference": "FP32 ONNX"}
+        ev = stages.evals.get(stage_of[thr_from])
+        thresholds = dict(ev.thresholds) if ev is not None else {}
+        import onnxruntime
+
+        info = {
+            "title": f"{model.cfg.get('name', 'custom')} ({model.nc} classes) -> {out.name}",
+            "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            "tool_version": tool_version(), "source": str(args.weights), "source_sha256": source_sha,
+            "stages": stages.rows, "imgsz": imgsz, "threads": args.threads, "latency_runs": args.latency_runs,
+            "cpu": cpu_name(), "ort_version": onnxruntime.__version__,
+            "data": str(args.data) if args.data else None, "split": "val",
+            "losses": _losses(stages.rows),
+            "settings": _settings(args, prune_info, n_swapped, calib_info, checked["targets"], int8_choice),
+            "graphs": graphs, "notes": notes + [f"onnxruntime vs torch (FP32): {exp['diff']}"],
+        }
+        from export.tensorrt import _atomic_write
+
+        _atomic_write(tmp / "report.md", render_report(info))
+        files["report"] = "report.md"
+        provenance = {
+            "source": {"path": str(args.weights), "sha256": source_sha, "act": original_act},
+            "command": "edge-export build " + " ".join(sys.argv[2:] if len(sys.argv) > 2 else []),
+            "pruning": prune_info,
+            "relu": {"swapped_modules": n_swapped} if args.relu else None,
+            "finetune": {"epochs": args.epochs, "batch": args.batch, "crop": args.crop, "lr0": args.lr0, "seed": args.seed} if args.epochs else None,
+            "calibration": calib_info,
+            "int8_precision": int8_choice,
+            "export": {"exporter": "torchscript", "opset": args.opset, "onnx_vs_torch": exp["diff"], "image_input": args.image_input,
+                       "channels": args.channels},
+            "lint": lint_report,
+            "thresholds_from": thr_from if ev is not None else None,
+            "map50": {r["stage"]: r["map50"] for r in stages.rows},
+            "map50_95": {r["stage"]: r["map50_95"] for r in stages.rows},
+            "build_seconds": round(time.time() - t_start, 1),
+        }
+        bw.write(tmp, model=bw.model_info(model, params, gmacs), imgsz=imgsz, graphs=graphs, thresholds=thresholds,
+                 files=files, provenance=_json_clean(provenance), stages=_json_clean(stages.rows), tool_version=tool_version())
+        from edge.bundle import load_bundle
+
+        load_bundle(tmp, verify=True)  # what the robot will do
+        from export.tensorrt import file_mode
+
+        os.chmod(tmp, file_mode(executable=True))
+        os.rename(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    log.info("bundle written to %s in %.0f s", out, time.time() - t_start)
+    return out
+
+
+def _settings(args, prune_info, n_swapped, calib_info, targets, int8_choice=None) -> dict:
+    s = {"imgsz": f"{args.imgsz[0]}x{args.imgsz[1]}", "input": "uint8 NHWC (in-graph preprocessing)" if args.image_input else "float32 NCHW",
+         "channels": args.channels}
+    if prune_info:
+        s["pruning"] = (f"{prune_info['by']} target -{prune_info['target']:.1%}, achieved -{prune_info['achieved']:.2%} "
+                        f"(uniform ratio {prune_info['ratio']:.4f}, importance {prune_info['importance']}, round_to {prune_info['round_to']})")
+    if args.relu:
+        s["activation"] = f"SiLU -> ReLU ({n_swapped} modules)"
+    if args.epochs:
+        s["fine-tune"] = f"{args.epochs} epochs per recovery stage, batch {args.batch}" + (f", crops {args.crop[0]}x{args.crop[1]}" if args.crop else "")
+    if calib_info:
+        s["calibration"] = f"MinMax over {calib_info['images']} letterboxed images from {calib_info['source']}"
+        s["INT8 targets"] = ", ".join(targets)
+        if int8_choice:
+            how = "measured" if int8_choice["search"] else "given"
+            s["INT8 precision"] = f"first conv {int8_choice['first_conv']}, Detect convs {int8_choice['detect']} ({how})"
+    return s
+
+
+def _json_clean(obj):
+    import math
+
+    if isinstance(obj, dict):
+        return {str(k): _json_clean(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_json_clean(v) for v in obj]
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    if hasattr(obj, "item") and callable(obj.item):
+        return _json_clean(obj.item())
+    return obj
+
+
+def run(args) -> int:
+    build(args)
+    return 0

@@ -1,0 +1,316 @@
+"""INT8 post-training quantization with onnxruntime (MinMax calibration), for two targets.
+
+Both graphs come from the same FP32 "core" graph (float NCHW input) and the same calibration
+ranges (collected once, MinMax over every calibration image, kept in a JSON cache):
+
+``tensorrt`` -- what TensorRT's explicit-quantization path accepts, TensorRT 8.5 included:
+    QDQ; int8 activations *and* weights, symmetric (every zero point 0); weights per output
+    channel (axis 0), activations per tensor; weights stay float initializers behind their own
+    Q/DQ pair (``AddQDQPairToWeight``), biases stay float (``QuantizeBias=False``: no int32 DQ),
+    one DQ per Q (``DedicatedQDQPair``), ReLU kept explicit (``QDQKeepRemovableActivations``);
+    only standard ai.onnx ops. :mod:`export.lint` checks every one of these rules.
+
+``cpu`` -- what onnxruntime's CPU provider runs fastest on x86 (measured, FACTS.md): QDQ U8S8:
+    uint8 asymmetric activations, int8 symmetric weights, int32 biases (onnxruntime fuses
+    DQ -> Conv -> Q into QLinearConv with VNNI kernels).
+
+In both the Detect decode (sigmoid, grid, anchors: box coordinates in pixels) stays float. The
+first convolution and the Detect output convolutions can be kept in higher precision
+(:class:`Precision`); what was kept is recorded in the bundle.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+TARGETS = ("cpu", "tensorrt")
+# Operators quantized. Conv (+ its ReLU), the residual Add, Concat, MaxPool (SPPF) and Resize
+# (the upsample): with these the whole ReLU backbone and neck run in int8. SiLU graphs also get
+# Sigmoid and Mul.
+OP_TYPES = ["Conv", "Relu", "Add", "Concat", "MaxPool", "Resize"]
+OP_TYPES_SILU = OP_TYPES + ["Sigmoid", "Mul"]
+
+
+@dataclass
+class Precision:
+    """Which layers stay in higher precision.
+
+    ``first_conv``: "int8" or "fp32" (the image-reading convolution, layer 0).
+    ``detect``: "int8" (inputs, weights and outputs quantized), "int8-float-out" (int8 inputs and
+    weights, float outputs: no Q/DQ on the raw logits) or "fp32" (not quantized at all).
+    """
+
+    first_conv: str = "int8"
+    detect: str = "int8-float-out"
+
+    def __post_init__(self):
+        if self.first_conv not in ("int8", "fp32"):
+            raise ValueError(f"first_conv must be int8 or fp32, got {self.first_conv!r}")
+        if self.detect not in ("int8", "int8-float-out", "fp32"):
+            raise ValueError(f"detect must be int8, int8-float-out or fp32, got {self.detect!r}")
+
+
+def target_settings(target: str, per_channel_cpu: bool = True) -> dict:
+    """quantize_static keyword arguments for a target."""
+    from onnxruntime.quantization import QuantFormat, QuantType
+
+    if target == "tensorrt":
+        return dict(
+            quant_format=QuantFormat.QDQ, activation_type=QuantType.QInt8, weight_type=QuantType.QInt8,
+            per_channel=True, reduce_range=False,
+            extra_options={
+                "ActivationSymmetric": True, "WeightSymmetric": True, "AddQDQPairToWeight": True,
+                "QuantizeBias": False, "DedicatedQDQPair": True, "QDQKeepRemovableActivations": True,
+                "QDQOpTypePerChannelSupportToAxis": {"Conv": 0},
+            },
+        )
+    if target == "cpu":
+        return dict(
+            quant_format=QuantFormat.QDQ, activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
+            per_channel=per_channel_cpu, reduce_range=False,
+            extra_options={"ActivationSymmetric": False, "WeightSymmetric": True},
+        )
+    raise ValueError(f"unknown target {target!r}; known: {', '.join(TARGETS)}")
+
+
+def describe(target: str, precision: Precision, n_calib: int, per_channel_cpu: bool = True) -> dict:
+    """The ``quantization`` record of a bundle graph entry."""
+    if target == "tensorrt":
+        d = {
+            "format": "QDQ", "calibration": "MinMax", "activations": "int8 symmetric per-tensor",
+            "weights": "int8 symmetric per-channel (axis 0), float initializer + Q/DQ pair",
+            "bias": "float", "dedicated_qdq_pairs": True, "tensorrt": ">= 8.5 explicit quantization",
+        }
+    else:
+        d = {
+            "format": "QDQ", "calibration": "MinMax", "activations": "uint8 asymmetric per-tensor",
+            "weights": "int8 symmetric " + ("per-channel (axis 0)" if per_channel_cpu else "per-tensor"),
+            "bias": "int32", "form": "U8S8",
+        }
+    d.update({"calibration_images": int(n_calib), "first_conv": precision.first_conv, "detect": precision.detect})
+    return d
+
+
+# --------------------------------------------------------------------------------------------------
+class _QuietRoot(logging.Filter):
+    """onnxruntime's quantizer logs straight to the root logger (every tensor, every scale it
+    adjusts); while it runs, drop those records below ERROR. Records of named loggers are kept."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return record.name != "root" or record.levelno >= logging.ERROR
+
+
+class quiet_ort:
+    """Context manager: silence onnxruntime.quantization's root-logger chatter."""
+
+    def __enter__(self):
+        self.f = _QuietRoot()
+        logging.getLogger().addFilter(self.f)
+        return self
+
+    def __exit__(self, *exc):
+        logging.getLogger().removeFilter(self.f)
+        return False
+
+
+def _detect_prefix(proto) -> str:
+    """The node-name prefix of the Detect head, e.g. ``/model.24/``."""
+    idx = []
+    for n in proto.graph.node:
+        parts = n.name.split("/")
+        if len(parts) > 2 and parts[1].startswith("model."):
+            try:
+                idx.append(int(parts[1].split(".")[1]))
+            except ValueError:
+                pass
+    if not idx:
+        raise AssertionError("graph node names carry no /model.N/ scopes (export with the TorchScript exporter)")
+    return f"/model.{max(idx)}/"
+
+
+def layer_nodes(proto) -> dict[str, list[str]]:
+    """Node names by role: ``first_conv``, ``detect_convs``, ``decode`` (the rest of Detect)."""
+    pre = _detect_prefix(proto)
+    convs = [n for n in proto.graph.node if n.op_type == "Conv"]
+    inp = proto.graph.input[0].name
+    first = [n.name for n in convs if inp in n.input or any(i.startswith("images") for i in n.input[:1])][:1]
+    if not first:
+        first = [convs[0].name]
+    detect_convs = [n.name for n in convs if n.name.startswith(pre)]
+    decode = [n.name for n in proto.graph.node if n.name.startswith(pre) and n.name not in detect_convs]
+    return {"first_conv": first, "detect_convs": detect_convs, "decode": decode, "prefix": [pre]}
+
+
+def fp32_layers(proto, precision: Precision) -> list[str]:
+    """Human-readable names of what stayed float (bundle ``fp32_layers``)."""
+    roles = layer_nodes(proto)
+    det = roles["prefix"][0].strip("/")
+    out = [f"{det} decode (sigmoid, grid, anchors)"]
+    if precision.first_conv == "fp32":
+        out.append("model.0 (first conv)")
+    if precision.detect == "fp32":
+        out += [f"{det}.m.{k} (Detect output conv)" for k in range(len(roles["detect_convs"]))]
+    elif precision.detect == "int8-float-out":
+        out += [f"{det}.m.{k} output (raw logits, float)" for k in range(len(roles["detect_convs"]))]
+    return out
+
+
+def _remove_output_qdq(proto, conv_names) -> int:
+    """Drop ``Q -> DQ`` on the outputs of the named nodes (their consumers read the float output)."""
+    g = proto.graph
+    by_name = {n.name: n for n in g.node}
+    consumers: dict[str, list] = {}
+    for n in g.node:
+        for i in n.input:
+            consumers.setdefault(i, []).append(n)
+    drop = set()
+    for name in conv_names:
+        node = by_name.get(name)
+        if node is None:
+            continue
+        out = node.output[0]
+        for q in consumers.get(out, []):
+            if q.op_type != "QuantizeLinear":
+                continue
+            for dq in consumers.get(q.output[0], []):
+                if dq.op_type != "DequantizeLinear":
+                    continue
+                for c in consumers.get(dq.output[0], []):
+                    for k, i in enumerate(c.input):
+                        if i == dq.output[0]:
+                            c.input[k] = out
+                drop.add(id(dq))
+            drop.add(id(q))
+    keep = [n for n in g.node if id(n) not in drop]
+    del g.node[:]
+    g.node.extend(keep)
+    used = {i for n in g.node for i in n.input}
+    inits = [t for t in g.initializer if t.name in used]
+    del g.initializer[:]
+    g.initializer.extend(inits)
+    return len(drop)
+
+
+def _float_inputs(proto, node_names) -> int:
+    """Feed the named (excluded) nodes the float tensor behind their ``Q -> DQ`` input, so a layer
+    kept in float really reads float (onnxruntime leaves excluded nodes on the dequantized,
+    int8-rounded tensor when a neighbour shares it). Orphaned Q/DQ nodes are removed."""
+    g = proto.graph
+    producer = {o: n for n in g.node for o in n.output}
+    changed = 0
+    for n in g.node:
+        if n.name not in node_names:
+            continue
+        for k, i in enumerate(n.input):
+            dq = producer.get(i)
+            if dq is None or dq.op_type != "DequantizeLinear":
+                continue
+            q = producer.get(dq.input[0])
+            if q is None or q.op_type != "QuantizeLinear":
+                continue
+            n.input[k] = q.input[0]
+            changed += 1
+    _drop_dead(proto)
+    return changed
+
+
+def _drop_dead(proto) -> None:
+    """Remove Q/DQ nodes whose outputs nobody reads, and unused initializers."""
+    g = proto.graph
+    outputs = {o.name for o in g.output}
+    while True:
+        used = {i for n in g.node for i in n.input} | outputs
+        dead = [n for n in g.node if n.op_type in ("QuantizeLinear", "DequantizeLinear") and not any(o in used for o in n.output)]
+        if not dead:
+            break
+        ids = {id(n) for n in dead}
+        keep = [n for n in g.node if id(n) not in ids]
+        del g.node[:]
+        g.node.extend(keep)
+    used = {i for n in g.node for i in n.input}
+    inits = [t for t in g.initializer if t.name in used]
+    del g.initializer[:]
+    g.initializer.extend(inits)
+
+
+def calibration_cache(core_path, reader, cache_path, op_types) -> None:
+    """Run MinMax calibration once and write onnxruntime's JSON range cache."""
+    from onnxruntime.quantization import CalibrationMethod
+    from onnxruntime.quantization.calibrate import create_calibrator, save_tensors_data
+
+    with tempfile.TemporaryDirectory(prefix="calib-") as td:
+        cal = create_calibrator(
+            Path(core_path), op_types, augmented_model_path=os.path.join(td, "augmented.onnx"),
+            calibrate_method=CalibrationMethod.MinMax,
+            # No CalibMaxIntermediateOutputs: in onnxruntime 1.32 it discards every full chunk
+            # without merging its ranges. Not needed either: the augmented graph returns only a
+            # ReduceMin/ReduceMax pair per tensor, a few KB per image.
+        )
+        reader.rewind()
+        with quiet_ort():
+            cal.collect_data(reader)
+            ranges = cal.compute_data()
+        del cal
+    save_tensors_data(ranges, cache_path)
+
+
+def trt_cache_ranges(ranges: dict, core_proto, precision: Precision) -> dict:
+    """The calibration ranges TensorRT's implicit INT8 may use: not the Detect decode's tensors
+    (pixel coordinates: one int8 step would be ~10 px) nor the graph output, and not the raw logits
+    unless the Detect convs are fully int8. A tensor without a scale stays FP16/FP32 in TensorRT."""
+    roles = layer_nodes(core_proto)
+    producer = {o: n.name for n in core_proto.graph.node for o in n.output}
+    skip_nodes = set(roles["decode"])
+    if precision.detect != "int8":
+        skip_nodes |= set(roles["detect_convs"])
+    outputs = {o.name for o in core_proto.graph.output}
+    return {k: v for k, v in ranges.items() if k not in outputs and producer.get(k) not in skip_nodes}
+
+
+def load_ranges(cache_path) -> dict[str, tuple[float, float]]:
+    from onnxruntime.quantization.calibrate import load_tensors_data
+
+    td = load_tensors_data(cache_path)
+    return {k: (float(np.asarray(v.range_value[0]).min()), float(np.asarray(v.range_value[1]).max())) for k, v in td.items()}
+
+
+def quantize_core(core_path, out_path, target: str, cache_path, precision: Precision | None = None,
+                  op_types=None, per_channel_cpu: bool = True):
+    """Quantize the FP32 core graph for ``target`` with the cached ranges; returns the ModelProto."""
+    import onnx
+    from onnxruntime.quantization import CalibrationMethod, quantize_static
+
+    precision = precision or Precision()
+    proto = onnx.load(str(core_path))
+    roles = layer_nodes(proto)
+    exclude = list(roles["decode"])
+    if precision.first_conv == "fp32":
+        exclude += roles["first_conv"]
+    if precision.detect == "fp32":
+        exclude += roles["detect_convs"]
+    kw = target_settings(target, per_channel_cpu)
+    with tempfile.TemporaryDirectory(prefix="quant-") as td:
+        tmp = os.path.join(td, "q.onnx")
+        with quiet_ort():
+            quantize_static(
+                str(core_path), tmp, calibration_data_reader=None, calibrate_method=CalibrationMethod.MinMax,
+                op_types_to_quantize=list(op_types or OP_TYPES), nodes_to_exclude=exclude,
+                calibration_cache_path=str(cache_path), **kw,
+            )
+        q = onnx.load(tmp)
+    if precision.detect == "int8-float-out":
+        _remove_output_qdq(q, roles["detect_convs"])
+    kept_float = (roles["first_conv"] if precision.first_conv == "fp32" else []) + (
+        roles["detect_convs"] if precision.detect == "fp32" else [])
+    if kept_float:
+        _float_inputs(q, set(kept_float))
+    # quantize_static leaves the model's metadata as it was; keep it and say what happened.
+    return q

@@ -1,0 +1,226 @@
+"""The TensorRT side of a bundle: the Jetson build script, calibration caches, a Python builder.
+
+Two ways to an INT8 engine on the Jetson:
+
+* **explicit quantization** (recommended): the bundle's ``tensorrt`` graph carries its own Q/DQ
+  scales; ``trtexec --onnx=int8_tensorrt.onnx --int8 --fp16`` builds it (fp16 for the layers that
+  stayed float). Nothing else is needed.
+* **implicit quantization** of the FP32 graph with a calibration cache: ``trtexec
+  --onnx=fp32.onnx --int8 --fp16 --calib=tensorrt/fp32.calib``. The cache is written here from
+  onnxruntime's MinMax calibration ranges in TensorRT's own text format (a header line, then
+  ``tensor: <float32 scale as big-endian hex>`` with scale = max|range| / 127). onnxruntime's
+  own table for its TensorRT execution provider (``write_calibration_table``: ``calibration.json``,
+  ``calibration.flatbuffers``, ``calibration.cache``) is written beside it in ``tensorrt/ort/``.
+
+:func:`build_engine` does the same as the script with the ``tensorrt`` Python package where it is
+installed (JetPack ships it); elsewhere it fails with a one-line message.
+"""
+
+from __future__ import annotations
+
+import os
+import shlex
+import struct
+import tempfile
+from pathlib import Path
+
+from calib.errors import UserError
+
+# TensorRT's calibration cache header names the version and the calibrator; trtexec's --calib uses
+# an EntropyCalibrator2, so that is the algorithm the header must name for trtexec to read it.
+TRT_CACHE_VERSION = {"8.5": "8501", "10": "100300"}
+TRT_CACHE_ALGO = "EntropyCalibration2"
+
+
+def file_mode(executable: bool = False) -> int:
+    """0644 (0755) less the process umask: what a plain open() would have given."""
+    umask = os.umask(0)
+    os.umask(umask)
+    return (0o755 if executable else 0o644) & ~umask
+
+
+def _atomic_write(path: Path, data: bytes | str, mode: int | None = None) -> None:
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=".tmp-", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data.encode() if isinstance(data, str) else data)
+        os.chmod(tmp, file_mode() if mode is None else mode)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def scale_hex(amax: float) -> str:
+    """A TensorRT cache value: the int8 scale ``amax / 127`` as big-endian float32 hex."""
+    s = max(float(amax), 1e-12) / 127.0
+    return struct.pack(">f", s).hex()
+
+
+def parse_cache(text: str) -> tuple[str, dict[str, float]]:
+    """Read a TensorRT calibration cache back: (header, {tensor: scale})."""
+    lines = [ln for ln in text.splitlines() if ln.strip()]
+    if not lines or not lines[0].startswith("TRT-"):
+        raise ValueError("not a TensorRT calibration cache (no TRT- header)")
+    out = {}
+    for ln in lines[1:]:
+        name, _, hx = ln.rpartition(": ")
+        out[name] = struct.unpack(">f", bytes.fromhex(hx.strip()))[0]
+    return lines[0], out
+
+
+def write_trt_cache(ranges: dict[str, tuple[float, float]], path: str | os.PathLike, trt_version: str = "8.5",
+                    rename: dict[str, str] | None = None) -> int:
+    """Write ``{tensor: (min, max)}`` as a TensorRT calibration cache; returns the entry count.
+
+    ``rename`` maps calibration tensor names to the graph's (e.g. the float input of an
+    image-input graph is ``images_nchw``, not ``images``).
+    """
+    rename = rename or {}
+    header = f"TRT-{TRT_CACHE_VERSION[trt_version]}-{TRT_CACHE_ALGO}"
+    rows = [header]
+    for name in sorted(ranges):
+        lo, hi = ranges[name]
+        rows.append(f"{rename.get(name, name)}: {scale_hex(max(abs(lo), abs(hi)))}")
+    _atomic_write(Path(path), "\n".join(rows) + "\n")
+    return len(rows) - 1
+
+
+def write_ort_tables(cache_json: str | os.PathLike, out_dir: str | os.PathLike) -> list[str]:
+    """onnxruntime's ``write_calibration_table`` from the MinMax range cache, into ``out_dir``."""
+    from onnxruntime.quantization.calibrate import load_tensors_data
+    from onnxruntime.quantization.quant_utils import write_calibration_table
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    from export.quantize import quiet_ort
+
+    td = load_tensors_data(cache_json)
+    with quiet_ort():
+        write_calibration_table(dict(td.data), dir=str(out_dir))
+    return sorted(p.name for p in out_dir.iterdir())
+
+
+def build_script(engines: list[dict], workspace_mib: int = 2048) -> str:
+    """The bash script that builds every engine on the Jetson with trtexec.
+
+    ``engines``: ``{"name" (the graph key), "onnx" (path relative to the bundle), "explicit" (bool),
+    "int8" (bool, default True), "calib" (path relative to the bundle or None)}``. Each engine is
+    written as ``tensorrt/<onnx file stem>.engine``.
+    """
+    lines = [
+        "#!/usr/bin/env bash",
+        "# Build TensorRT engines from this bundle, on the Jetson that will run them (engines are",
+        "# specific to the GPU and the TensorRT version). Written by edge-export build.",
+        "#",
+        "#   ./tensorrt/build_engine.sh            # every engine below",
+        "#   ./tensorrt/build_engine.sh tensorrt   # one of them (a graph key of bundle.json)",
+        "#",
+        "# Engines are written beside this script as <graph file name>.engine, where the robot's",
+        "# detector (backend=tensorrt) looks for them.",
+        "#",
+        "# TRTEXEC: path of trtexec (default: on PATH, else /usr/src/tensorrt/bin/trtexec)",
+        "# WORKSPACE_MIB: builder workspace (default %d)" % workspace_mib,
+        "# EXTRA: more trtexec flags, e.g. EXTRA='--useDLACore=0 --allowGPUFallback' on Xavier",
+        "set -euo pipefail",
+        'HERE="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"',
+        'BUNDLE="$(dirname "$HERE")"',
+        'TRTEXEC="${TRTEXEC:-$(command -v trtexec || echo /usr/src/tensorrt/bin/trtexec)}"',
+        f'WORKSPACE_MIB="${{WORKSPACE_MIB:-{int(workspace_mib)}}}"',
+        'EXTRA="${EXTRA:-}"',
+        'if [ ! -x "$TRTEXEC" ]; then echo "trtexec not found (set TRTEXEC=/path/to/trtexec)" >&2; exit 2; fi',
+        'want="${1:-all}"',
+        "",
+    ]
+    for e in engines:
+        flags = ["--int8", "--fp16"] if e.get("int8", True) else ["--fp16"]
+        if e.get("calib"):
+            flags.append(f'--calib="$BUNDLE/{e["calib"]}"')
+        cmd = (
+            f'"$TRTEXEC" --onnx="$BUNDLE/{e["onnx"]}" {" ".join(flags)} '
+            f'--memPoolSize=workspace:"$WORKSPACE_MIB" '
+            f'--timingCacheFile="$HERE/timing.cache" '
+            f'--saveEngine="$HERE/{Path(e["onnx"]).stem}.engine" $EXTRA'
+        )
+        what = ("explicit quantization (Q/DQ in the graph)" if e.get("explicit") else
+                "implicit INT8 from the calibration cache" if e.get("calib") else "FP16")
+        lines += [
+            f'if [ "$want" = all ] || [ "$want" = {shlex.quote(e["name"])} ]; then',
+            f'  echo "building {e["name"]}: {what}"',
+            f"  {cmd}",
+            "fi",
+        ]
+    lines.append("")
+    return "\n".join(lines)
+
+
+def write_build_script(path: str | os.PathLike, engines: list[dict], workspace_mib: int = 2048) -> None:
+    _atomic_write(Path(path), build_script(engines, workspace_mib), mode=file_mode(executable=True))
+
+
+def build_engine(onnx_path: str | os.PathLike, engine_path: str | os.PathLike, *, int8: bool = True, fp16: bool = True,
+                 calib_cache: str | os.PathLike | None = None, workspace_mib: int = 2048,
+                 timing_cache: str | os.PathLike | None = None) -> Path:
+    """Build a serialized engine with the ``tensorrt`` Python package (on the Jetson).
+
+    For an explicitly quantized graph leave ``calib_cache`` None; for the FP32 graph give the
+    bundle's ``tensorrt/fp32.calib`` for implicit INT8.
+    """
+    try:
+        import tensorrt as trt  # noqa: PLC0415
+    except ImportError:
+        raise UserError(
+            "the tensorrt Python package is not installed on this machine (JetPack ships it on the Jetson); "
+            "build there, or run the bundle's tensorrt/build_engine.sh with trtexec"
+        ) from None
+    onnx_path, engine_path = Path(onnx_path), Path(engine_path)
+    logger = trt.Logger(trt.Logger.WARNING)
+    builder = trt.Builder(logger)
+    flags = 0
+    if hasattr(trt.NetworkDefinitionCreationFlag, "EXPLICIT_BATCH"):  # required by 8.x, default in 10.x
+        flags = 1 << int(trt.NetworkDefinitionCreationFlag.EXPLICIT_BATCH)
+    network = builder.create_network(flags)
+    parser = trt.OnnxParser(network, logger)
+    if not parser.parse(onnx_path.read_bytes()):
+        errs = "; ".join(str(parser.get_error(i)) for i in range(parser.num_errors))
+        raise UserError(f"{onnx_path}: TensorRT's ONNX parser refused the graph: {errs[:300]}")
+    config = builder.create_builder_config()
+    config.set_memory_pool_limit(trt.MemoryPoolType.WORKSPACE, int(workspace_mib) << 20)
+    if fp16:
+        config.set_flag(trt.BuilderFlag.FP16)
+    if int8:
+        config.set_flag(trt.BuilderFlag.INT8)
+    if calib_cache is not None:
+        cache_bytes = Path(calib_cache).read_bytes()
+
+        class _CacheCalibrator(trt.IInt8EntropyCalibrator2):
+            def __init__(self):
+                super().__init__()
+
+            def get_batch_size(self):
+                return 1
+
+            def get_batch(self, names):
+                return None  # everything comes from the cache
+
+            def read_calibration_cache(self):
+                return cache_bytes
+
+            def write_calibration_cache(self, cache):
+                return None
+
+        config.int8_calibrator = _CacheCalibrator()
+    tc = None
+    if timing_cache is not None:
+        blob = Path(timing_cache).read_bytes() if Path(timing_cache).exists() else b""
+        tc = config.create_timing_cache(blob)
+        config.set_timing_cache(tc, ignore_mismatch=False)
+    serialized = builder.build_serialized_network(network, config)
+    if serialized is None:
+        raise UserError(f"{onnx_path}: TensorRT could not build an engine (see the log above)")
+    _atomic_write(engine_path, bytes(serialized))
+    if tc is not None:
+        _atomic_write(Path(timing_cache), bytes(tc.serialize()))
+    return engine_path

@@ -1,0 +1,163 @@
+"""edge-export build / verify end to end on a tiny model; bundle integrity; bad input."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import onnx
+import pytest
+import torch
+
+import models
+from calib.errors import UserError
+from edge.bundle import load_bundle, sha256_file
+from export.build import _check_drop, _Stages
+from export.cli import main
+from export.onnx_export import ort_session, read_metadata, to_graph_input
+
+
+
+def test_tiny_bundle_contents(tiny_bundle, tiny_ckpt):
+    b = load_bundle(tiny_bundle, verify=True)
+    info = b.info
+    assert set(info.graphs) == {"reference", "cpu", "tensorrt"}
+    for key, g in info.graphs.items():
+        assert g.input_format == "uint8_nhwc" and g.channels == "bgr" and (tiny_bundle / g.file).is_file()
+        md = read_metadata(onnx.load(str(tiny_bundle / g.file)))
+        assert json.loads(md["names"]) == info.model.names == ["box", "disc"]
+    assert info.graphs["cpu"].precision == "int8" and info.graphs["cpu"].quantization["form"] == "U8S8"
+    assert info.graphs["tensorrt"].quantization["activations"].startswith("int8 symmetric")
+    assert any("decode" in s for s in info.graphs["tensorrt"].fp32_layers)
+    assert info.model.act == "relu" and info.input.width == 320 and info.input.height == 192
+    assert info.provenance["source"]["sha256"] == sha256_file(tiny_ckpt)
+    assert info.provenance["pruning"]["achieved"] >= 0.2 and info.provenance["pruning"]["round_to"] == 8
+    assert set(info.thresholds) <= set(info.model.names)
+    stages = [s["stage"] for s in info.stages]
+    assert stages == ["original", "pruned", "pruned + fine-tune", "ReLU", "ReLU + fine-tune", "FP32 ONNX", "INT8 cpu", "INT8 tensorrt"]
+    assert all(s["map50"] is not None for s in info.stages)  # every stage evaluated
+    report = (tiny_bundle / "report.md").read_text()
+    for s in stages:
+        assert f"| {s} |" in report
+    for f in ("tensorrt/build_engine.sh", "tensorrt/fp32.calib", "tensorrt/ort/calibration.flatbuffers", "report.md"):
+        assert any(e.file == f for e in info.files.values()), f
+    assert (tiny_bundle / "tensorrt" / "fp32.calib").read_text().startswith("TRT-8501-")
+    assert "images_nchw:" in (tiny_bundle / "tensorrt" / "fp32.calib").read_text()  # the image-input graph's float tensor
+
+
+def test_tiny_bundle_graphs_lint_and_verify(tiny_bundle, capsys):
+    assert main(["lint", str(tiny_bundle / "int8_tensorrt.onnx"), "--target", "tensorrt"]) == 0
+    assert main(["lint", str(tiny_bundle / "fp32.onnx"), "--target", "tensorrt"]) == 0
+    assert main(["lint", str(tiny_bundle / "int8_cpu.onnx"), "--target", "tensorrt"]) == 1  # U8S8 is not TensorRT's
+    capsys.readouterr()
+    assert main(["verify", str(tiny_bundle)]) == 0
+    out = capsys.readouterr().out
+    assert "sha256 ok" in out and "verify: ok" in out and out.count("runs, output") == 3
+
+
+def test_fp32_graph_is_the_final_model(tiny_bundle):
+    """The saved final checkpoint (pruned, ReLU, fine-tuned) and the FP32 graph compute the same thing."""
+    m = models.load_model(tiny_bundle / "model.pt").eval()
+    assert m.act == "relu"
+    frame = np.random.default_rng(3).integers(0, 256, (1, 192, 320, 3), dtype=np.uint8)  # BGR
+    with torch.no_grad():
+        ref = m(torch.from_numpy(to_graph_input(frame, "float32_nchw", "rgb")))[0].numpy()
+    y = ort_session(tiny_bundle / "fp32.onnx").run(None, {"images": frame})[0]
+    assert np.abs(y[..., 4:] - ref[..., 4:]).max() <= 1e-4
+    assert (np.abs(y[..., :4] - ref[..., :4]) / np.maximum(1, np.abs(ref[..., :4]))).max() <= 1e-4
+
+
+def test_tampered_bundle_is_rejected(tiny_bundle, tmp_path, capsys):
+    copy = tmp_path / "copy"
+    shutil.copytree(tiny_bundle, copy)
+    p = copy / "int8_cpu.onnx"
+    data = bytearray(p.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    p.write_bytes(bytes(data))
+    assert main(["verify", str(copy)]) == 2
+    err = capsys.readouterr().err
+    assert "sha256 of int8_cpu.onnx" in err and len(err.strip().splitlines()) == 1
+    with pytest.raises(UserError):
+        load_bundle(copy)
+    (copy / "int8_cpu.onnx").unlink()
+    assert main(["verify", str(copy)]) == 2
+
+
+def test_plain_build_is_the_model_as_it_is(tiny_ckpt, tmp_path):
+    out = tmp_path / "plain"
+    assert main(["build", str(tiny_ckpt), "--out", str(out), "--imgsz", "128", "96", "--latency-runs", "0"]) == 0
+    b = load_bundle(out)
+    assert set(b.info.graphs) == {"reference"} and b.info.graphs["reference"].input_format == "float32_nchw"
+    assert [s["stage"] for s in b.info.stages] == ["original", "FP32 ONNX"]
+    assert b.info.model.act == "silu"
+    m = models.load_model(tiny_ckpt).eval()
+    x = np.random.default_rng(0).random((1, 3, 96, 128), dtype=np.float32)
+    with torch.no_grad():
+        ref = m(torch.from_numpy(x))[0].numpy()
+    y = ort_session(out / "fp32.onnx").run(None, {"images": x})[0]
+    assert np.abs(y[..., 4:] - ref[..., 4:]).max() <= 1e-4
+    script = (out / "tensorrt" / "build_engine.sh").read_text()
+    assert '--onnx="$BUNDLE/fp32.onnx" --fp16 --memPool' in script and "--int8" not in script
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["--int8"], "--int8 needs calibration images"),
+    (["--prune-size", "1.0"], "must be in (0, 1)"),
+    (["--prune-size", "0"], "must be in (0, 1)"),
+    (["--imgsz", "650", "384"], "multiples of the model's largest stride 32"),
+    (["--calib", "X"], "only used with --int8"),
+    (["--epochs", "2", "--relu"], "give --data"),
+    (["--targets", "gpu", "--int8", "--calib", "X"], "--targets"),
+    (["--max-drop", "1"], "give --data"),
+])
+def test_bad_flag_combinations_fail_before_work(tiny_ckpt, tmp_path, capsys, extra, message):
+    out = tmp_path / "b"
+    assert main(["build", str(tiny_ckpt), "--out", str(out), *extra]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and message in err[0], err
+    assert not out.exists() and list(tmp_path.iterdir()) == []
+
+
+def test_existing_out_and_bad_calibration_folder(tiny_ckpt, tmp_path, capsys):
+    out = tmp_path / "exists"
+    out.mkdir()
+    assert main(["build", str(tiny_ckpt), "--out", str(out)]) == 2
+    assert "already exists" in capsys.readouterr().err
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    out2 = tmp_path / "b2"
+    assert main(["build", str(tiny_ckpt), "--out", str(out2), "--int8", "--calib", str(empty)]) == 2
+    assert "no images" in capsys.readouterr().err and not out2.exists()
+    assert main(["build", str(tmp_path / "missing.pt"), "--out", str(out2)]) == 2
+    assert not out2.exists()
+
+
+def test_failure_midway_leaves_no_bundle(tiny_ckpt, tiny_data, tmp_path, monkeypatch):
+    import export.quantize as qz
+
+    def boom(*a, **k):
+        raise RuntimeError("simulated failure in quantization")
+
+    monkeypatch.setattr(qz, "quantize_core", boom)
+    out = tmp_path / "b"
+    with pytest.raises(RuntimeError, match="simulated"):
+        main(["build", str(tiny_ckpt), "--out", str(out), "--imgsz", "128", "96", "--int8", "--calib", str(tiny_data),
+              "--calib-images", "2", "--latency-runs", "0"])
+    assert not out.exists()
+    assert list(tmp_path.iterdir()) == []  # no temporary folder left behind either
+
+
+def test_max_drop_fails_loudly():
+    st = _Stages((64, 64), 1, 0, None, None, 1, None, progress=False)
+    st.rows = [
+        {"stage": "original", "map50": 0.80, "checked": False},
+        {"stage": "pruned", "map50": 0.10, "checked": False},  # before its fine-tune: not a deliverable
+        {"stage": "pruned + fine-tune", "map50": 0.795, "checked": True},
+    ]
+    _check_drop(st, 1.0)  # 0.5 points: fine
+    _check_drop(st, None)
+    st.rows.append({"stage": "INT8 cpu", "map50": 0.78, "checked": True})
+    with pytest.raises(UserError, match=r"stage .INT8 cpu. has mAP50 0.7800, 2.00 points below the original.s 0.8000 \(--max-drop 1\)"):
+        _check_drop(st, 1.0)
+    _check_drop(st, 2.5)
