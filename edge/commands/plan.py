@@ -1,0 +1,81 @@
+"""``edge plan``: measure the detector and print the rate-scheduling analysis, start nothing.
+
+    edge plan [--config daemon.yaml] [--cameras N] [--mode strict|best-effort] [--json]
+
+The number of cameras comes from the config (``cameras``, else the cameras the sources name;
+a synthetic source: the rig's; a bag without a ``cameras`` map: the rig's cameras that have a
+topic) unless ``--cameras`` says. Sources are not opened (no rendering, no devices). Exit 0 when
+the plan is feasible, 1 when it is not.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", metavar="YAML", help="daemon.yaml (default: the synthetic demo)")
+    p.add_argument("--cameras", type=int, metavar="N", help="plan for N cameras instead of the config's")
+    p.add_argument("--mode", choices=["strict", "best-effort"], help="override the config's mode")
+    p.add_argument("--json", action="store_true", help="print the analysis as JSON")
+
+
+def camera_names(cfg, rig) -> list[str]:
+    if cfg.cameras is not None:
+        return list(cfg.cameras)
+    names: list[str] = []
+    for s in cfg.sources:
+        kind = s.kind
+        if kind == "synthetic":
+            names += list(s.cameras) if s.cameras is not None else list(rig.cameras)
+        elif kind in ("opencv", "folder"):
+            names.append(s.camera)
+        elif kind == "bag":
+            names += list(s.cameras) if s.cameras is not None else [n for n, c in rig.cameras.items() if c.topic]
+    return list(dict.fromkeys(names))
+
+
+def run(args) -> int:
+    from calib import load_rig
+    from calib.errors import UserError
+    from edge.commands.run import load
+    from edge.config import resolve_path
+    from edge.daemon import Daemon
+    from edge.detector import Detector
+
+    cfg, cdir, cpath = load(args)
+    rig = load_rig(resolve_path(cfg.rig, cdir))
+    names = camera_names(cfg, rig)
+    if args.cameras is not None:
+        if args.cameras < 1:
+            raise UserError(f"--cameras {args.cameras}: need at least 1")
+        names = [names[i % len(names)] if names else list(rig.cameras)[i % len(rig.cameras)] for i in range(args.cameras)]
+    if not names:
+        raise UserError(f"{cpath}: no cameras to plan for; list cameras or give --cameras N")
+    bad = [n for n in names if n not in rig.cameras]
+    if bad:
+        raise UserError(f"{cpath}: cameras {bad} are not in the rig (it has {', '.join(rig.cameras)})")
+    bundle = resolve_path(cfg.bundle, cdir)
+    if not bundle.exists():
+        raise UserError(f"bundle {bundle} does not exist; build one with edge-export build, or fix bundle in the config")
+    d = cfg.detector
+    det = Detector(bundle, target=d.target, providers=d.providers, threads=d.threads, spinning=False,
+                   allow_fallback=d.allow_fallback, backend=d.backend, thresholds=cfg.thresholds or None)
+    dm = Daemon(cfg, cdir, cdir, mode=args.mode)
+    dm.rig, dm.detector, dm.cameras, dm.runners = rig, det, names, []
+    formats = {getattr(s, "format", "bgr") for s in cfg.sources}
+    dm._conversion_ms = (lambda: Daemon._nv12_conversion_ms(rig.cameras[names[0]].model)) if "nv12" in formats else (lambda: 0.0)
+    lines: list[str] = []
+    try:
+        analysis = dm.plan(echo=lines.append)
+    except UserError:
+        analysis = dm.analysis
+    finally:
+        det.close()
+    if args.json:
+        print(json.dumps(analysis.to_dict(), indent=1))
+    else:
+        print("\n".join(lines))
+    return 0 if analysis.feasible else 1

@@ -1,0 +1,41 @@
+"""The no-config demo: the synthetic 5-camera rig + LiDAR + the committed demo bundle, for a
+bounded time, then the summary. What ``make demo`` runs::
+
+    python -m edge.demo [--duration 60] [--out DIR] [--config demo.yaml] [--mode ...]
+
+The first run renders the synthetic route into the cache (minutes; see docs/daemon.md), later
+runs replay it. Exit 0 when the run completed; the bar (>= 5 Hz per camera, no gap above
+220 ms) is in the printed digest and summary.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from calib.errors import run_cli
+
+
+def main(argv=None) -> int:
+    def _main(argv):
+        p = argparse.ArgumentParser(prog="edge-demo", description=__doc__.split("\n\n")[0])
+        p.add_argument("--duration", type=float, default=60.0, metavar="S", help="seconds to run (default 60)")
+        p.add_argument("--out", metavar="DIR", help="output folder (default ./edge-out/<time>)")
+        p.add_argument("--config", metavar="YAML", help="another daemon.yaml (default: edge/config/demo.yaml)")
+        p.add_argument("--mode", choices=["strict", "best-effort"], help="override the config's mode")
+        p.add_argument("--status", dest="status", action="store_true", default=None, help="force the live status line")
+        args = p.parse_args(argv)
+        import logging
+
+        logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+        from edge.commands import run as run_cmd
+
+        ns = argparse.Namespace(config=args.config, duration=args.duration, out=args.out, mode=args.mode,
+                                log_format=None, status=args.status, metrics_port=None, no_metrics=False)
+        return run_cmd.run(ns)
+
+    return run_cli(_main, argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,80 @@
+"""Sources: cameras, LiDAR and odometry behind one small interface (see :mod:`edge.sources.base`).
+
+| kind        | loader            | what                                                             |
+|-------------|-------------------|------------------------------------------------------------------|
+| `synthetic` | `SyntheticSource` | the simulated 5-camera rig + LiDAR + odometry (edge.sim), GT     |
+| `opencv`    | `OpenCVSource`    | `cv2.VideoCapture`: V4L2 device, video file, RTSP/HTTP URL       |
+| `folder`    | `FolderSource`    | a folder of images with timestamps (file, names or a rate)       |
+| `bag`       | `BagSource`       | ROS1/ROS2 bags: Image, CompressedImage, PointCloud2, Odometry    |
+
+``make_loader(cfg, rig, where, base_dir)`` picks the loader for a source's config model.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from edge.sources.bag import BagConfig, BagSource
+from edge.sources.base import (
+    FORMATS,
+    STREAM_KINDS,
+    CameraFrame,
+    GroundTruth,
+    Pacer,
+    Pose,
+    Scan,
+    SourceLoader,
+    SourceRunner,
+    Stream,
+    StreamInfo,
+    check_frame,
+)
+from edge.sources.folder import FolderConfig, FolderSource
+from edge.sources.opencv import OpenCVConfig, OpenCVSource
+from edge.sources.synthetic import SyntheticConfig, SyntheticSource
+
+SOURCE_KINDS = ("synthetic", "opencv", "folder", "bag")
+
+
+def make_loader(cfg, rig, where: str = "sources", base_dir: Path | None = None, progress: bool = True) -> SourceLoader:
+    """The loader for one ``sources[]`` entry (a validated config model)."""
+    if isinstance(cfg, SyntheticConfig):
+        if cfg.cache_dir and base_dir is not None and not Path(cfg.cache_dir).expanduser().is_absolute():
+            cfg = cfg.model_copy(update={"cache_dir": str(base_dir / cfg.cache_dir)})
+        return SyntheticSource(cfg, rig, progress=progress)
+    if isinstance(cfg, OpenCVConfig):
+        if base_dir is not None and isinstance(cfg.uri, str) and "://" not in cfg.uri and not cfg.uri.isdigit() \
+                and not cfg.uri.startswith("/") and not cfg.uri.startswith("~"):
+            cfg = cfg.model_copy(update={"uri": str(base_dir / cfg.uri)})
+        return OpenCVSource(cfg, rig, where)
+    if isinstance(cfg, FolderConfig):
+        return FolderSource(cfg, rig, where, base_dir)
+    if isinstance(cfg, BagConfig):
+        return BagSource(cfg, rig, where, base_dir)
+    raise TypeError(f"unknown source config {type(cfg).__name__}")
+
+
+__all__ = [
+    "FORMATS",
+    "SOURCE_KINDS",
+    "STREAM_KINDS",
+    "BagConfig",
+    "BagSource",
+    "CameraFrame",
+    "FolderConfig",
+    "FolderSource",
+    "GroundTruth",
+    "OpenCVConfig",
+    "OpenCVSource",
+    "Pacer",
+    "Pose",
+    "Scan",
+    "SourceLoader",
+    "SourceRunner",
+    "Stream",
+    "StreamInfo",
+    "SyntheticConfig",
+    "SyntheticSource",
+    "check_frame",
+    "make_loader",
+]
