@@ -4,6 +4,7 @@ from calib._cli import dispatch
 
 COMMANDS = {
     "run": ("bench.suite", "run the benchmark suite and write tables, JSON and plots"),
+    "readme": ("bench.report", "rewrite the README benchmark block from the latest results.json"),
 }
 
 

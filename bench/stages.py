@@ -1,0 +1,443 @@
+"""Detector stages side by side: every export stage of one model, timed in one run.
+
+The stages (:data:`STAGES`), all built with export/'s own functions from one model:
+
+========================  =====================================================================
+``fp32-silu``             the unpruned SiLU model, FP32, float NCHW RGB input: what upstream's
+                          ONNX export gives (the baseline of every speed-up)
+``pruned``                channel-pruned (``export.prune.prune_to_target``, ``--prune-size``,
+                          ``--round-to``), still SiLU, FP32
+``relu``                  pruned + SiLU->ReLU (``export.activation.swap_to_relu``), FP32
+``int8-trt``              the ``tensorrt`` INT8 form (symmetric int8 QDQ), run on the CPU for
+                          reference: it is what TensorRT needs, not what a CPU runs fast
+``int8-cpu``              the ``cpu`` INT8 form (U8S8 QDQ), float input
+``int8-cpu-img``          the same with the uint8 NHWC image input (cast/scale/transpose inside
+                          the graph, the first QuantizeLinear folded away): the deployable graph
+========================  =====================================================================
+
+The ReLU-based stages take BGR (the R/B swap is folded into the first convolution by
+``export.onnx_export.prepare_for_export(..., "bgr")``, as the bundles do); latency does not
+depend on the channel order. Weights are random (He-normal, ``export.speed``'s initialization:
+activations stay O(1) as in a trained network) unless ``--weights`` gives a checkpoint; latency
+does not depend on the values. INT8 ranges come from MinMax calibration on ``calib_images``
+frames (random smooth frames, or the dataset's train images with ``--data``).
+
+Timing (:func:`time_interleaved`): for one thread count and batch, every graph gets its own
+onnxruntime CPU session (intra-op threads = the thread count, one inter-op thread, spinning off
+as in the daemon), one warm-up run, then rounds in which each graph runs once in turn, so load
+from other processes hits every stage alike. The number of rounds fits a time budget between
+``min_runs`` and ``max_runs``. Each row reports p50/p90/p99 over the rounds, throughput
+(batch / p50), GMACs (convolution multiply-accumulates, ``models.info``), achieved GMAC/s and its
+share of the measured peak (``bench.peaks``), file size, and for float-input graphs the host
+conversion of letterboxed uint8 frames to float NCHW that a deployment pays on top ("frame to
+output").
+"""
+
+from __future__ import annotations
+
+import inspect
+import logging
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from bench.stats import summarize
+from calib.errors import UserError
+
+log = logging.getLogger(__name__)
+
+__all__ = ["STAGES", "STAGE_LABELS", "BuiltGraph", "GraphBuilder", "time_interleaved", "host_conversion_ms",
+           "stage_rows", "random_frames", "session", "BASELINE"]
+
+#: stage key -> (label, model, precision, target, image input)
+STAGES: dict[str, tuple[str, str, str, str | None, bool]] = {
+    "fp32-silu": ("FP32 SiLU (upstream-equivalent export)", "base", "fp32", None, False),
+    "pruned": ("pruned, FP32 SiLU", "pruned", "fp32", None, False),
+    "relu": ("pruned + ReLU, FP32", "relu", "fp32", None, False),
+    "int8-trt": ("pruned + ReLU, INT8 tensorrt form (QDQ s8s8)", "relu", "int8", "tensorrt", False),
+    "int8-cpu": ("pruned + ReLU, INT8 cpu form (QDQ U8S8)", "relu", "int8", "cpu", False),
+    "int8-cpu-img": ("pruned + ReLU, INT8 cpu form, uint8 image input", "relu", "int8", "cpu", True),
+}
+STAGE_LABELS = {k: v[0] for k, v in STAGES.items()}
+BASELINE = "fp32-silu"
+
+
+@dataclass
+class BuiltGraph:
+    """One ONNX graph on disk and what the tables need to know about it."""
+
+    stage: str
+    cfg: str
+    imgsz: tuple[int, int]
+    batch: int
+    path: Path
+    precision: str
+    input_format: str  # float32_nchw | uint8_nhwc
+    channels: str  # rgb | bgr
+    params: int
+    gmacs: float  # per frame
+    act: str
+    label: str = ""
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def file_mb(self) -> float:
+        return self.path.stat().st_size / 1e6
+
+
+def random_frames(n: int, w: int, h: int, seed: int = 0) -> np.ndarray:
+    """(n, h, w, 3) uint8 smooth random BGR frames (camera-like statistics, fixed seed)."""
+    import cv2
+
+    rng = np.random.default_rng(seed)
+    out = np.empty((n, h, w, 3), np.uint8)
+    for i in range(n):
+        small = rng.integers(0, 256, (max(h // 16, 2), max(w // 16, 2), 3), dtype=np.uint8)
+        img = cv2.resize(small, (w, h), interpolation=cv2.INTER_CUBIC)
+        noise = rng.integers(-6, 7, img.shape, dtype=np.int16)
+        out[i] = np.clip(img.astype(np.int16) + noise, 0, 255).astype(np.uint8)
+    return out
+
+
+def session(path, threads: int):
+    """An onnxruntime CPU session as the daemon opens one (spinning off)."""
+    from export.onnx_export import ort_session
+
+    return ort_session(path, threads=int(threads), options={"session.intra_op.allow_spinning": "0"})
+
+
+class GraphBuilder:
+    """Builds (once, into ``work``) the stage graphs of one model at any input size and batch.
+
+    ``weights``: a checkpoint for ``models.load_model`` (else ``cfg`` with random He-normal
+    weights). ``data``: a data.yaml whose train images calibrate INT8 (else random frames).
+    """
+
+    def __init__(self, cfg: str, work: Path, *, nc: int = 7, weights: str | None = None, prune_size: float = 0.225,
+                 round_to: int = 32, seed: int = 0, calib_images: int = 2, data: str | None = None, progress: bool = False,
+                 echo=None):
+        self.cfg = cfg
+        self.nc = nc
+        self.work = Path(work)
+        self.weights = weights
+        self.prune_size = prune_size
+        self.round_to = round_to
+        self.seed = seed
+        self.calib_images = calib_images
+        self.data = data
+        self.progress = progress
+        self.echo = echo or (lambda msg: log.info("%s", msg))
+        self._models: dict[str, object] = {}
+        self._info: dict[tuple, tuple[int, float]] = {}
+        self.prune_info: dict | None = None
+        self.build_s: dict[str, float] = {}
+        import hashlib
+        import json
+
+        base = (Path(weights).stem if weights else Path(cfg).stem).replace(os.sep, "_")
+        # graphs of other settings (seed, pruning, calibration) never share a file name
+        self.tag = f"{base}-{hashlib.sha256(json.dumps(self._cache_key()).encode()).hexdigest()[:8]}"
+        self.work.mkdir(parents=True, exist_ok=True)
+        self._load_numbers()
+
+    # ------------------------------------------------------------------ numbers kept with the graphs
+    def _numbers_path(self) -> Path:
+        return self.work / f"{self.tag}-numbers.json"
+
+    def _load_numbers(self) -> None:
+        """Parameters, GMACs and pruning results of graphs already in ``work`` (a reused cache), so
+        that timing cached graphs does not rebuild (and re-prune) the models."""
+        import json
+
+        try:
+            d = json.loads(self._numbers_path().read_text())
+        except (OSError, ValueError):
+            return
+        if d.get("key") != self._cache_key():
+            return
+        self.prune_info = d.get("prune_info")
+        self.cfg = d.get("cfg", self.cfg)
+        for k, v in d.get("numbers", {}).items():
+            key, size = k.split(" ")
+            w, h = (int(x) for x in size.split("x"))
+            self._info[(key, (w, h))] = (int(v[0]), float(v[1]))
+
+    def _save_numbers(self) -> None:
+        import json
+
+        from bench.report import atomic_write_text
+
+        d = {"key": self._cache_key(), "cfg": self.cfg, "prune_info": self.prune_info,
+             "numbers": {f"{k} {s[0]}x{s[1]}": list(v) for (k, s), v in self._info.items()}}
+        atomic_write_text(self._numbers_path(), json.dumps(d, indent=1))
+
+    def _cache_key(self) -> list:
+        return [self.cfg if not self.weights else str(Path(self.weights).resolve()), self.nc, self.prune_size, self.round_to,
+                self.seed, self.calib_images, str(Path(self.data).resolve()) if self.data else None]
+
+    # ------------------------------------------------------------------ models
+    def model(self, key: str):
+        if key in self._models:
+            return self._models[key]
+        t0 = time.perf_counter()
+        if key == "base":
+            import models
+
+            if self.weights:
+                m = models.load_model(self.weights)
+                if m.act != "silu":
+                    self.echo(f"note: {self.weights} is a {m.act} model; the 'fp32-silu' stage is that model as it is")
+                self.cfg = str(m.cfg.get("name", self.cfg))
+            else:
+                from export.speed import _he_init
+
+                m = models.build_model(self.cfg, nc=self.nc, act="silu")
+                _he_init(m, self.seed)
+            m.eval()
+        elif key == "pruned":
+            from export.prune import prune_to_target
+
+            res = prune_to_target(self.model("base"), size=self.prune_size, round_to=self.round_to, progress=self.progress)
+            self.prune_info = res.as_dict()
+            m = res.model.eval()
+        elif key == "relu":
+            from export.activation import swap_to_relu
+
+            m, _ = swap_to_relu(self.model("pruned"))
+            m.eval()
+        else:
+            raise KeyError(key)
+        self._models[key] = m
+        self.build_s[f"model:{key}"] = time.perf_counter() - t0
+        return m
+
+    def model_numbers(self, key: str, imgsz) -> tuple[int, float]:
+        """(parameters, GMACs per frame) of a model at ``imgsz``."""
+        k = (key, tuple(imgsz))
+        if k not in self._info:
+            from models.info import model_info
+
+            mi = model_info(self.model(key), tuple(imgsz))
+            self._info[k] = (int(mi.params), float(mi.gmacs))
+            self._save_numbers()
+        return self._info[k]
+
+    # ------------------------------------------------------------------ graphs
+    def _name(self, what: str, imgsz, batch: int) -> Path:
+        return self.work / f"{self.tag}-{imgsz[0]}x{imgsz[1]}-b{batch}-{what}.onnx"
+
+    def _core(self, key: str, imgsz, batch: int) -> Path:
+        """The FP32 core graph (float NCHW input) of a model, exported once."""
+        p = self._name(f"{key}-core", imgsz, batch)
+        if not p.exists():
+            from export.onnx_export import prepare_for_export, save_onnx
+
+            t0 = time.perf_counter()
+            channels = "bgr" if key == "relu" else "rgb"
+            prepared = prepare_for_export(self.model(key), channels)
+            save_onnx(_export_core(prepared, imgsz, batch), p)
+            self.build_s[p.name] = time.perf_counter() - t0
+        return p
+
+    def calibration_frames(self, imgsz) -> np.ndarray:
+        w, h = imgsz
+        if self.data:
+            from export.calibration import list_calibration_images, load_letterboxed
+
+            frames, _ = load_letterboxed(list_calibration_images(self.data, self.calib_images), (w, h))
+            return frames
+        return random_frames(self.calib_images, w, h, seed=self.seed + 1000)
+
+    def _ranges(self, imgsz) -> Path:
+        """MinMax ranges of the ReLU core at batch 1 (the batch-5 graphs reuse them: same tensor names)."""
+        cache = self.work / f"{self.tag}-{imgsz[0]}x{imgsz[1]}-ranges.json"
+        if not cache.exists():
+            from export import quantize as qz
+            from export.calibration import CalibrationReader
+
+            t0 = time.perf_counter()
+            core = self._core("relu", imgsz, 1)
+            reader = CalibrationReader(self.calibration_frames(imgsz), input_format="float32_nchw", channels="bgr")
+            tmp = cache.with_name(cache.name + ".tmp")
+            qz.calibration_cache(core, reader, tmp, qz.OP_TYPES)
+            os.replace(tmp, cache)
+            self.build_s[cache.name] = time.perf_counter() - t0
+        return cache
+
+    def graph(self, stage: str, imgsz, batch: int = 1) -> BuiltGraph:
+        """The stage's graph at ``imgsz`` (W, H) and static ``batch``, built if not yet in ``work``.
+
+        FP32 stages are the model's core graph itself; INT8 stages its quantized copy; the image
+        stage the quantized graph with the uint8 image input attached. Every file is written
+        atomically, so an interrupted build never leaves a graph that a reused cache would trust."""
+        if stage not in STAGES:
+            raise UserError(f"unknown stage {stage!r}; known: {', '.join(STAGES)}")
+        label, key, precision, target, image = STAGES[stage]
+        imgsz = (int(imgsz[0]), int(imgsz[1]))
+        if target is None:
+            p = self._core(key, imgsz, batch)
+        else:
+            from export.onnx_export import save_onnx
+
+            p = self._name(f"q-{target}", imgsz, batch)
+            if not p.exists():
+                from export import quantize as qz
+
+                ranges = self._ranges(imgsz)
+                core = self._core(key, imgsz, batch)
+                t0 = time.perf_counter()
+                save_onnx(qz.quantize_core(core, None, target, ranges, qz.Precision()), p)
+                self.build_s[p.name] = time.perf_counter() - t0
+            if image:
+                q, p = p, self._name(f"q-{target}-image", imgsz, batch)
+                if not p.exists():
+                    import onnx
+
+                    from export.onnx_export import attach_image_input
+
+                    t0 = time.perf_counter()
+                    save_onnx(attach_image_input(onnx.load(str(q)), fold_first_q=True), p)
+                    self.build_s[p.name] = time.perf_counter() - t0
+        params, gmacs = self.model_numbers(key, imgsz)
+        return BuiltGraph(stage, self.cfg, imgsz, batch, p, precision, "uint8_nhwc" if image else "float32_nchw",
+                          "bgr" if key == "relu" else "rgb", params, gmacs, "relu" if key == "relu" else "silu", label)
+
+
+def _export_core(prepared, imgsz, batch: int):
+    """export.onnx_export.export_core at a static batch (batch 1: the function itself)."""
+    from export.onnx_export import export_core
+
+    if batch == 1:
+        return export_core(prepared, imgsz)
+    if "batch" in inspect.signature(export_core).parameters:
+        return export_core(prepared, imgsz, batch=batch)
+    # export_core traces batch 1 only: trace at this batch the same way (TorchScript exporter,
+    # opset 17, constant folding) and simplify with export's own function.
+    import io
+    import warnings
+
+    import onnx
+    import torch
+
+    from export.onnx_export import DEFAULT_OPSET, INPUT_NAME, OUTPUT_NAME, simplify
+
+    w, h = imgsz
+    buf = io.BytesIO()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        torch.onnx.export(prepared, (torch.zeros(batch, 3, h, w),), buf, dynamo=False, opset_version=DEFAULT_OPSET,
+                          do_constant_folding=True, input_names=[INPUT_NAME], output_names=[OUTPUT_NAME])
+    return simplify(onnx.load_from_string(buf.getvalue()))
+
+
+# ---------------------------------------------------------------------------------------------- timing
+
+
+def _inputs(sess, frames_u8: np.ndarray):
+    """The graph's input name and tensor for letterboxed uint8 BGR frames (B, H, W, 3)."""
+    from export.onnx_export import to_graph_input
+
+    inp = sess.get_inputs()[0]
+    fmt = "uint8_nhwc" if inp.type == "tensor(uint8)" else "float32_nchw"
+    return inp.name, to_graph_input(frames_u8, fmt, "bgr")
+
+
+def time_interleaved(graphs: dict[str, Path], threads: int, frames_u8: np.ndarray, *, budget_s: float = 10.0,
+                     min_runs: int = 3, max_runs: int = 30, progress: bool = False, desc: str = "") -> dict[str, dict]:
+    """Time several graphs side by side (see the module doc). ``frames_u8``: (B, H, W, 3) uint8
+    letterboxed BGR frames, B = the graphs' batch. Returns ``{name: {"samples_ms": [...], **summary}}``."""
+    from tqdm import tqdm
+
+    if min_runs < 1 or max_runs < min_runs:
+        raise ValueError(f"need 1 <= min_runs <= max_runs, got {min_runs}, {max_runs}")
+    items = []
+    warm = 0.0
+    for name, p in graphs.items():
+        sess = session(p, threads)
+        iname, x = _inputs(sess, frames_u8)
+        t0 = time.perf_counter()
+        sess.run(None, {iname: x})
+        warm += time.perf_counter() - t0
+        items.append((name, sess, iname, x, []))
+    rounds = int(min(max_runs, max(min_runs, budget_s // max(warm, 1e-6))))
+    for _ in tqdm(range(rounds), desc=desc or f"{threads} thread(s), batch {len(frames_u8)}", disable=not progress, leave=False):
+        for name, sess, iname, x, ts in items:
+            t0 = time.perf_counter()
+            sess.run(None, {iname: x})
+            ts.append(1e3 * (time.perf_counter() - t0))
+    out = {}
+    for name, sess, _, _, ts in items:
+        out[name] = {"samples_ms": [round(t, 4) for t in ts], **summarize(ts)}
+    del items
+    return out
+
+
+def host_conversion_ms(frames_u8: np.ndarray, runs: int = 15) -> float:
+    """Median ms of the host route a float-input graph needs: uint8 BGR NHWC frames -> float32 NCHW RGB / 255."""
+    from export.onnx_export import to_graph_input
+
+    to_graph_input(frames_u8, "float32_nchw", "rgb")
+    ts = []
+    for _ in range(runs):
+        t0 = time.perf_counter()
+        to_graph_input(frames_u8, "float32_nchw", "rgb")
+        ts.append(1e3 * (time.perf_counter() - t0))
+    return summarize(ts)["p50"]
+
+
+# ---------------------------------------------------------------------------------------------- rows
+
+
+def stage_rows(measured: list[tuple[BuiltGraph, int, dict]], peaks: dict, host_ms: dict, thread_labels: dict | None = None,
+               accuracy: dict | None = None, baseline: str = BASELINE) -> list[dict]:
+    """Table rows from ``(graph, threads, timing)`` triples (timing: a :func:`time_interleaved` entry).
+
+    ``peaks``: :func:`bench.peaks.measure_peaks`'s dict (``{"fp32": {threads: GMAC/s}, "int8": ...}``);
+    ``host_ms[(imgsz, batch)]``: the host conversion of a batch (paid by float-input graphs);
+    ``accuracy[(cfg, imgsz, stage)]``: ``{"map50", "map50_95"}`` where evaluated. Speed-ups are
+    against the ``baseline`` stage's row (default ``fp32-silu``) of the same model, size, threads and batch.
+    """
+    thread_labels = thread_labels or {}
+    accuracy = accuracy or {}
+
+    def host(g, b):
+        return float(host_ms.get((tuple(g.imgsz), b), 0.0)) if g.input_format == "float32_nchw" else 0.0
+
+    base = {(g.cfg, tuple(g.imgsz), t, g.batch): (g, tm) for g, t, tm in measured if g.stage == baseline}
+    rows = []
+    for g, t, tm in measured:
+        b = g.batch
+        p50 = float(tm["p50"])
+        peak = (peaks.get(g.precision) or {}).get(t)
+        if peak is None:
+            peak = (peaks.get(g.precision) or {}).get(str(t))
+        gmacs = g.gmacs * b
+        achieved = gmacs / (p50 / 1e3)
+        h = host(g, b)
+        row = {
+            "model": g.cfg, "imgsz": list(g.imgsz), "stage": g.stage, "label": g.label or STAGE_LABELS.get(g.stage, g.stage),
+            "precision": g.precision, "input": g.input_format, "channels": g.channels, "act": g.act,
+            "threads": t, "threads_label": thread_labels.get(t, str(t)), "batch": b,
+            "p50_ms": p50, "p90_ms": tm["p90"], "p99_ms": tm["p99"], "min_ms": tm["min"], "spread": tm["spread"],
+            "runs": tm["n"], "throughput_fps": 1e3 * b / p50, "host_pre_ms": h, "frame_to_output_ms": p50 + h,
+            "params": g.params, "gmacs": gmacs, "gmac_s": achieved, "peak_gmac_s": peak,
+            "pct_of_peak": (100.0 * achieved / peak) if peak else None,
+            "file_mb": g.file_mb, "file": g.path.name, "speedup": None, "speedup_frame_to_output": None,
+            "map50": None, "map50_95": None,
+        }
+        bt = base.get((g.cfg, tuple(g.imgsz), t, b))
+        if bt is not None:
+            bg, btm = bt
+            row["speedup"] = float(btm["p50"]) / p50
+            row["speedup_frame_to_output"] = (float(btm["p50"]) + host(bg, b)) / (p50 + h)
+        acc = accuracy.get((g.cfg, tuple(g.imgsz), g.stage))
+        if acc:
+            row["map50"], row["map50_95"] = acc.get("map50"), acc.get("map50_95")
+        rows.append(row)
+    order = list(STAGES)
+    rows.sort(key=lambda r: (r["model"], -r["imgsz"][0] * r["imgsz"][1], r["batch"], r["threads"],
+                             order.index(r["stage"]) if r["stage"] in order else len(order)))
+    return rows
