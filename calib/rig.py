@@ -183,7 +183,14 @@ class Camera:
 
     T_camera_base: np.ndarray = field(init=False, repr=False)
 
-    def project(self, P_base) -> tuple[np.ndarray, np.ndarray]:
+    def project(self, points_in_camera) -> np.ndarray:
+        """(N,3) points in this camera's optical frame -> (N,2) pixels (== cv2.projectPoints).
+
+        NaN where a point is behind the camera or not finite (see ``CameraModel.project``).
+        """
+        return self.model.project(points_in_camera)
+
+    def project_base(self, P_base) -> tuple[np.ndarray, np.ndarray]:
         """(N,3) points in the base frame -> ``(uv (N,2), in_front (N,) bool)``.
 
         ``uv`` is NaN where ``in_front`` is False (behind the camera or non-finite).

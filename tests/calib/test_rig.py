@@ -61,7 +61,7 @@ def test_transform_maps_points_source_to_target():
     P_cam = transform_points(rig.transform("cam1", "lidar"), P_lidar)
     # independent: base -> cam via the camera pose's inverse computed by numpy
     assert np.allclose(P_cam, transform_points(np.linalg.inv(rig.cameras["cam1"].T_base_camera), P_base))
-    uv, front = rig.cameras["cam1"].project(P_base)
+    uv, front = rig.cameras["cam1"].project_base(P_base)
     assert np.allclose(uv[front], MODEL.project(P_cam[front]))
     assert np.isnan(uv[~front]).all()
 
@@ -144,7 +144,7 @@ def test_example_rig_geometry():
     assert el.shape == (64,) and el[0] == -22.5 and el[-1] == 22.5
     assert li.column_azimuths_deg().shape == (2048,)
     # a point 10 m ahead at camera height lands on the front camera's principal point row
-    uv, front = rig.cameras["front"].project([[10.16, 0.0, 0.5]])
+    uv, front = rig.cameras["front"].project_base([[10.16, 0.0, 0.5]])
     assert front[0] and np.allclose(uv[0], [rig.cameras["front"].model.cx, rig.cameras["front"].model.cy], atol=1e-9)
 
 
@@ -155,3 +155,17 @@ def test_lidar_validation():
         Lidar("l", np.eye(4), beams=0, columns=2048, vfov_deg=(-10, 10), range_m=100)
     with pytest.raises(ValueError, match="range_m"):
         Lidar("l", np.eye(4), beams=64, columns=2048, vfov_deg=(-10, 10), range_m=-1)
+
+
+def test_camera_project_takes_camera_frame_points_like_opencv():
+    """The issue's interface: rig.cameras[name].project(points_in_camera) -> (N,2) == cv2.projectPoints."""
+    import cv2
+
+    from calib import load_rig
+
+    rig = load_rig(pathlib.Path(__file__).resolve().parents[2] / "calib" / "rigs" / "d455x5.yaml")
+    cam = rig.cameras["front_left"]
+    rng = np.random.default_rng(3)
+    P = np.column_stack([rng.uniform(-2, 2, 50), rng.uniform(-1, 1, 50), rng.uniform(1, 20, 50)])
+    ref, _ = cv2.projectPoints(P, np.zeros(3), np.zeros(3), cam.model.K, cam.model.dist)
+    assert np.abs(cam.project(P) - ref.reshape(-1, 2)).max() < 1e-3

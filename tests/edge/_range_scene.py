@@ -65,7 +65,7 @@ def scene(rig, rng, *, distance, gap, size, enlarge=1.3, shift=0.1, noise=0.02, 
     P_l = dirs_l[keep] * t[:, None]  # the rays leave the LiDAR origin
     # Detection box: the object's projected bounding box, enlarged and shifted.
     corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
-    uv, _ = cam.project(corners)
+    uv, _ = cam.project_base(corners)
     bx1, by1 = uv.min(axis=0) + 0.5
     bx2, by2 = uv.max(axis=0) + 0.5
     w, h = bx2 - bx1, by2 - by1
