@@ -14,6 +14,38 @@ import sys
 from calib.errors import UserError, run_cli
 
 
+class StderrHandler(logging.StreamHandler):
+    """A log handler that writes to whatever ``sys.stderr`` is *now*.
+
+    ``logging.basicConfig`` binds the stream object at configuration time; when that object is
+    later replaced or closed (pytest's capture, a redirected daemon), every log call then fails.
+    """
+
+    def __init__(self):
+        super().__init__(sys.stderr)
+
+    @property
+    def stream(self):
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, value):  # StreamHandler.__init__ assigns it; the property ignores it
+        pass
+
+
+def configure_logging(level: int = logging.INFO, formatter: logging.Formatter | None = None) -> logging.Handler:
+    """Route the root logger to stderr (one handler, replacing earlier stderr handlers of ours)."""
+    root = logging.getLogger()
+    for h in list(root.handlers):
+        if isinstance(h, StderrHandler):
+            root.removeHandler(h)
+    handler = StderrHandler()
+    handler.setFormatter(formatter or logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+    root.addHandler(handler)
+    root.setLevel(level)
+    return handler
+
+
 def dispatch(prog: str, description: str, commands: dict[str, tuple[str, str]], argv=None) -> int:
     """``commands`` maps a sub-command name to ``(module path, one-line help)``."""
 
@@ -37,10 +69,7 @@ def dispatch(prog: str, description: str, commands: dict[str, tuple[str, str]], 
                 module.add_arguments(p)
                 modules[name] = module
         args = parser.parse_args(argv)
-        logging.basicConfig(
-            level=logging.DEBUG if args.verbose else logging.INFO,
-            format="%(asctime)s %(levelname)s %(name)s: %(message)s",
-        )
+        configure_logging(logging.DEBUG if args.verbose else logging.INFO)
         if args.command is None:
             parser.print_help()
             return 2

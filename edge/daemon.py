@@ -42,6 +42,7 @@ from pathlib import Path
 import numpy as np
 
 from calib.errors import UserError
+from calib._cli import StderrHandler
 from edge.config import DaemonConfig, resolve_path
 from edge.metrics import CpuMeter, MetricsServer, rss_bytes
 from edge.scheduler import MonotonicClock, PlanAnalysis, Scheduler, analyze, measure_latency
@@ -84,7 +85,7 @@ def setup_logging(fmt: str = "text", level: str = "info", file: Path | None = No
     for h in list(root.handlers):
         root.removeHandler(h)
     formatter = JsonFormatter() if fmt == "json" else logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s")
-    handlers: list[logging.Handler] = [logging.StreamHandler(sys.stderr)]
+    handlers: list[logging.Handler] = [StderrHandler()]
     if file is not None:
         handlers.append(logging.FileHandler(file, encoding="utf-8"))
     for h in handlers:

@@ -25,9 +25,9 @@ def main(argv=None) -> int:
         p.add_argument("--mode", choices=["strict", "best-effort"], help="override the config's mode")
         p.add_argument("--status", dest="status", action="store_true", default=None, help="force the live status line")
         args = p.parse_args(argv)
-        import logging
+        from calib._cli import configure_logging
 
-        logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+        configure_logging()
         from edge.commands import run as run_cmd
 
         ns = argparse.Namespace(config=args.config, duration=args.duration, out=args.out, mode=args.mode,

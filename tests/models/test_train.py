@@ -161,6 +161,11 @@ def test_fine_tune_a_pruned_model_object(tmp_path):
     assert read_results(tmp_path / "ft" / "results.csv")[0]["epoch"] == "1"
 
 
+def _error_lines(stderr: str) -> list[str]:
+    """The error lines of a command's stderr (log lines of INFO level may precede them)."""
+    return [line for line in stderr.strip().splitlines() if " error: " in line]
+
+
 def test_bad_input(tmp_path, capsys):
     yml = make_dataset(tmp_path, n_train=2, n_val=1)
     models.save_checkpoint(models.build_model("yolov5n", nc=2), tmp_path / "nc2.pt")
@@ -183,8 +188,8 @@ def test_bad_input(tmp_path, capsys):
     for argv, needle in cases:
         capsys.readouterr()
         assert cli(argv) == 2, argv
-        err = capsys.readouterr().err.strip()
-        assert needle in err and len(err.splitlines()) == 1, (argv, err)
+        err = _error_lines(capsys.readouterr().err)
+        assert len(err) == 1 and needle in err[0], (argv, err)
     # A malformed label line and an undecodable image stop the run before it starts, naming them.
     bad_ds = make_dataset(tmp_path / "bad_ds", n_train=2, n_val=1)
     label = tmp_path / "bad_ds" / "labels" / "train" / "001.txt"
@@ -197,8 +202,8 @@ def test_bad_input(tmp_path, capsys):
         capsys.readouterr()
         assert cli(["train", "--data", str(bad_ds), "--cfg", "yolov5n", "--imgsz", "96", "64", "--epochs", "1",
                     "--out", str(tmp_path / "h"), "--threads", "1"]) == 2
-        err = capsys.readouterr().err.strip()
-        assert needle in err and len(err.splitlines()) == 1, err
+        err = _error_lines(capsys.readouterr().err)
+        assert len(err) == 1 and needle in err[0], err
     for name in "abcdefgh":
         assert not (tmp_path / name / "last.pt").exists()
     with pytest.raises(UserError, match="must be a number"):
