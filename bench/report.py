@@ -23,9 +23,9 @@ import io
 import json
 import math
 import os
-import tempfile
 from pathlib import Path
 
+from calib.atomic import atomic_write_bytes, atomic_write_text
 from calib.errors import UserError
 
 __all__ = [
@@ -40,26 +40,6 @@ OUTPUT_FILES = ("results.md", "results.json", "README-section.md", "latency_stag
 
 
 # ---------------------------------------------------------------------------------------------- writing
-
-
-def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
-    """Write via a temporary file in the same folder and ``os.replace``."""
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, p)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
-def atomic_write_text(path: str | os.PathLike, text: str) -> None:
-    atomic_write_bytes(path, text.encode("utf-8"))
 
 
 # ---------------------------------------------------------------------------------------------- markdown
@@ -476,7 +456,7 @@ def write_outputs(results: dict, out_dir: str | os.PathLike, repo_root: str | os
     files["results.json"] = (json.dumps(results, indent=1, default=_json_default) + "\n").encode()
     written = []
     for name, data in files.items():
-        atomic_write_bytes(out / name, data)
+        atomic_write_bytes(out / name, data, make_parents=True)
         written.append(out / name)
     for name in OUTPUT_FILES:
         if name not in files and (out / name).exists():

@@ -9,9 +9,7 @@ from __future__ import annotations
 import io as _io
 import logging
 import math
-import os
 import pathlib
-import tempfile
 
 import numpy as np
 import yaml
@@ -60,30 +58,8 @@ _LIDAR_KEYS = {"name", "beams", "columns", "vfov_deg", "range_m", "min_range_m",
 _TRANSFORM_KEYS = {"translation", "rpy_deg", "quaternion_xyzw", "matrix"}
 
 
-# ---- atomic writes ------------------------------------------------------------------------------
-def atomic_write_bytes(path, data: bytes) -> None:
-    """Write ``data`` to ``path`` via a temp file in the same directory and ``os.replace``."""
-    path = pathlib.Path(path)
-    parent = path.parent if str(path.parent) else pathlib.Path(".")
-    if not parent.is_dir():
-        raise UserError(f"{path}: directory {parent} does not exist; create it or choose another output path")
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
-
-
-def atomic_write_text(path, text: str) -> None:
-    atomic_write_bytes(path, text.encode("utf-8"))
+# ---- atomic writes: calib.atomic (re-exported here for existing callers) -------------------------
+from calib.atomic import atomic_write_bytes, atomic_write_text  # noqa: E402,F401
 
 
 # ---- YAML with line numbers and duplicate-key detection -------------------------------------------

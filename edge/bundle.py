@@ -17,12 +17,12 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import tempfile
 from pathlib import Path
 from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from calib.atomic import atomic_write_text
 from calib.errors import UserError
 
 SCHEMA = "earlap-bundle"
@@ -233,16 +233,5 @@ def write_bundle_json(root: str | os.PathLike, data: dict[str, Any]) -> BundleIn
     except ValidationError as exc:
         raise ValueError(_format_validation_error(root / BUNDLE_FILE, exc)) from None
     text = json.dumps(info.model_dump(by_alias=True), indent=2, sort_keys=False) + "\n"
-    fd, tmp = tempfile.mkstemp(prefix=".bundle-", suffix=".json", dir=root)
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, 0o644)  # mkstemp makes it 0600; a bundle is read by other users (the daemon's)
-        os.replace(tmp, root / BUNDLE_FILE)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    atomic_write_text(root / BUNDLE_FILE, text)
     return info

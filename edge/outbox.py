@@ -36,11 +36,11 @@ import json
 import logging
 import os
 import sqlite3
-import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from calib.atomic import atomic_open, fsync_dir
 from calib.errors import UserError
 from edge.comms import Report
 
@@ -79,15 +79,6 @@ CREATE TABLE images(
     PRIMARY KEY (object_id, version, idx)
 );
 """
-
-
-def fsync_dir(path) -> None:
-    """fsync a directory so that entries created or renamed in it are durable."""
-    fd = os.open(str(path), os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
 
 
 @dataclass(frozen=True)
@@ -183,20 +174,9 @@ class Outbox:
         return json.dumps(h, sort_keys=True, separators=(",", ":")) + "\n"
 
     def _regenerate_jsonl(self):
-        d = self.jsonl_path.parent
-        fd, tmp = tempfile.mkstemp(prefix=f".{self.jsonl_path.name}.", suffix=".tmp", dir=d)
-        try:
-            with os.fdopen(fd, "w", encoding="utf-8") as f:
-                for header, committed in self._db.execute("SELECT header, committed FROM reports ORDER BY committed, rowid"):
-                    f.write(self._header_line(header, committed))
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, self.jsonl_path)
-            fsync_dir(d)
-        except BaseException:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-            raise
+        with atomic_open(self.jsonl_path, "w") as f:
+            for header, committed in self._db.execute("SELECT header, committed FROM reports ORDER BY committed, rowid"):
+                f.write(self._header_line(header, committed))
 
     # ------------------------------------------------------------------------------ writes
     def put(self, report: Report) -> bool:

@@ -36,9 +36,7 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import re
-import tempfile
 import threading
 import time
 from pathlib import Path
@@ -46,6 +44,7 @@ from pathlib import Path
 import zmq
 from pydantic import BaseModel, ConfigDict, Field
 
+from calib.atomic import atomic_write_bytes
 from calib.errors import UserError
 from edge.comms import ID_RE, Report
 from edge.outbox import Outbox, fsync_dir
@@ -251,20 +250,6 @@ class Forwarder:
 
 
 # ------------------------------------------------------------------------------- receiver
-def _atomic_write(path: Path, data: bytes) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 class Receiver:
     """The base-station side: a ROUTER that stores reports and acknowledges them (module doc)."""
 
@@ -388,9 +373,9 @@ class Receiver:
         header["received"] = time.time()
         for i, (im, meta) in enumerate(zip(report.images, header["images"])):
             name = f"{report.object_id}.v{report.version}.{i}.jpg"
-            _atomic_write(d / name, im.jpeg)
+            atomic_write_bytes(d / name, im.jpeg)
             meta["file"] = name
-        _atomic_write(d / f"{report.object_id}.json", json.dumps(header, indent=1, sort_keys=True).encode())
+        atomic_write_bytes(d / f"{report.object_id}.json", json.dumps(header, indent=1, sort_keys=True).encode())
         fsync_dir(d)
         old = re.compile(re.escape(report.object_id) + r"\.v(\d+)\.\d+\.jpg")
         for p in d.glob(f"{report.object_id}.v*.jpg"):  # the previous versions' images

@@ -474,9 +474,9 @@ def build(args) -> Path:
             "settings": _settings(args, prune_info, n_swapped, calib_info, checked["targets"], int8_choice),
             "graphs": graphs, "notes": notes + [f"onnxruntime vs torch (FP32): {exp['diff']}"],
         }
-        from export.tensorrt import _atomic_write
+        from calib.atomic import atomic_write_text
 
-        _atomic_write(tmp / "report.md", render_report(info))
+        atomic_write_text(tmp / "report.md", render_report(info))
         files["report"] = "report.md"
         provenance = {
             "source": {"path": str(args.weights), "sha256": source_sha, "act": original_act},
@@ -499,9 +499,9 @@ def build(args) -> Path:
         from edge.bundle import load_bundle
 
         load_bundle(tmp, verify=True)  # what the robot will do
-        from export.tensorrt import file_mode
+        from calib.atomic import default_file_mode
 
-        os.chmod(tmp, file_mode(executable=True))
+        os.chmod(tmp, default_file_mode(executable=True))
         os.rename(tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)

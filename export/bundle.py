@@ -7,7 +7,6 @@ Graph keys (= targets): ``reference`` (the FP32 graph ``fp32.onnx``, also the Te
 from __future__ import annotations
 
 import datetime
-import os
 from typing import Any
 
 from edge.bundle import BundleInfo, file_entry, write_bundle_json
@@ -64,11 +63,4 @@ def write(root, *, model: dict, imgsz, graphs: dict, thresholds: dict[str, float
     }
     if nms:
         data["nms"] = nms
-    info = write_bundle_json(root, data)
-    # edge.bundle writes through mkstemp (mode 0600); the robot may run as another user.
-    from pathlib import Path
-
-    from export.tensorrt import file_mode
-
-    os.chmod(Path(root) / "bundle.json", file_mode())
-    return info
+    return write_bundle_json(root, data)

@@ -27,7 +27,6 @@ import json
 import os
 import tempfile
 import warnings
-from pathlib import Path
 
 import numpy as np
 
@@ -270,19 +269,10 @@ def save_onnx(proto, path: str | os.PathLike) -> None:
     """Write atomically (temp file in the same folder, then rename)."""
     import onnx
 
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".onnx", dir=path.parent)
-    os.close(fd)
-    try:
-        onnx.save(proto, tmp)
-        from export.tensorrt import file_mode
+    from calib.atomic import atomic_path
 
-        os.chmod(tmp, file_mode())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with atomic_path(path, suffix=".onnx") as tmp:
+        onnx.save(proto, str(tmp))
 
 
 def full_check(path: str | os.PathLike) -> None:

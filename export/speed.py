@@ -202,9 +202,9 @@ def run(args) -> int:
         text = table(res, pre, names[0], meta)
         print(text)
         if args.out:
-            from export.tensorrt import _atomic_write
+            from calib.atomic import atomic_write_text
 
-            _atomic_write(Path(args.out), text)
+            atomic_write_text(Path(args.out), text)
     finally:
         if tmp is not None:
             tmp.cleanup()

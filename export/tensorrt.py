@@ -21,36 +21,15 @@ from __future__ import annotations
 import os
 import shlex
 import struct
-import tempfile
 from pathlib import Path
 
 from calib.errors import UserError
+from calib.atomic import atomic_write_bytes, atomic_write_text, default_file_mode
 
 # TensorRT's calibration cache header names the version and the calibrator; trtexec's --calib uses
 # an EntropyCalibrator2, so that is the algorithm the header must name for trtexec to read it.
 TRT_CACHE_VERSION = {"8.5": "8501", "10": "100300"}
 TRT_CACHE_ALGO = "EntropyCalibration2"
-
-
-def file_mode(executable: bool = False) -> int:
-    """0644 (0755) less the process umask: what a plain open() would have given."""
-    umask = os.umask(0)
-    os.umask(umask)
-    return (0o755 if executable else 0o644) & ~umask
-
-
-def _atomic_write(path: Path, data: bytes | str, mode: int | None = None) -> None:
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data.encode() if isinstance(data, str) else data)
-        os.chmod(tmp, file_mode() if mode is None else mode)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def scale_hex(amax: float) -> str:
@@ -84,7 +63,7 @@ def write_trt_cache(ranges: dict[str, tuple[float, float]], path: str | os.PathL
     for name in sorted(ranges):
         lo, hi = ranges[name]
         rows.append(f"{rename.get(name, name)}: {scale_hex(max(abs(lo), abs(hi)))}")
-    _atomic_write(Path(path), "\n".join(rows) + "\n")
+    atomic_write_text(Path(path), "\n".join(rows) + "\n")
     return len(rows) - 1
 
 
@@ -157,7 +136,7 @@ def build_script(engines: list[dict], workspace_mib: int = 2048) -> str:
 
 
 def write_build_script(path: str | os.PathLike, engines: list[dict], workspace_mib: int = 2048) -> None:
-    _atomic_write(Path(path), build_script(engines, workspace_mib), mode=file_mode(executable=True))
+    atomic_write_text(Path(path), build_script(engines, workspace_mib), perm=default_file_mode(executable=True))
 
 
 def build_engine(onnx_path: str | os.PathLike, engine_path: str | os.PathLike, *, int8: bool = True, fp16: bool = True,
@@ -220,7 +199,7 @@ def build_engine(onnx_path: str | os.PathLike, engine_path: str | os.PathLike, *
     serialized = builder.build_serialized_network(network, config)
     if serialized is None:
         raise UserError(f"{onnx_path}: TensorRT could not build an engine (see the log above)")
-    _atomic_write(engine_path, bytes(serialized))
+    atomic_write_bytes(engine_path, bytes(serialized))
     if tc is not None:
-        _atomic_write(Path(timing_cache), bytes(tc.serialize()))
+        atomic_write_bytes(Path(timing_cache), bytes(tc.serialize()))
     return engine_path

@@ -21,10 +21,8 @@ import dataclasses
 import datetime
 import io
 import math
-import os
 import pathlib
 import pickle
-import tempfile
 import types
 import zipfile
 from typing import Any
@@ -32,6 +30,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from calib.atomic import atomic_open, atomic_write_text  # noqa: F401 (atomic_write_text: re-exported)
 from calib.errors import UserError
 from models import config as cfgmod
 from models.yolo import DetectionModel
@@ -616,38 +615,9 @@ def _actual_act(model: DetectionModel, path) -> str:
 
 
 def atomic_torch_save(obj, path) -> None:
-    """``torch.save`` to a temp file beside ``path``, then ``os.replace``; nothing half-written on failure."""
+    """``torch.save`` through :func:`calib.atomic.atomic_open`: nothing half-written on failure."""
     path = pathlib.Path(path)
     if not path.parent.exists():
         raise UserError(f"checkpoint {path}: folder {path.parent} does not exist; create it first")
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            torch.save(obj, fh)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
-
-
-def atomic_write_text(path, text: str) -> None:
-    """Write ``text`` to ``path`` atomically (temp file beside it, then ``os.replace``)."""
-    path = pathlib.Path(path)
-    if not path.parent.exists():
-        raise UserError(f"{path}: folder {path.parent} does not exist; create it first")
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as fh:
-            fh.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
+    with atomic_open(path, "wb") as fh:
+        torch.save(obj, fh)

@@ -17,14 +17,12 @@ with the labels there.
 
 from __future__ import annotations
 
-import contextlib
 import hashlib
 import json
 import logging
 import math
 import os
 import sys
-import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -32,6 +30,7 @@ from typing import Callable
 
 import numpy as np
 
+from calib.atomic import atomic_write_text  # noqa: F401 (re-exported for train)
 from calib.errors import UserError
 from models import metrics as mt
 from models.data import DataConfig, YoloDataset, BatchLoader, load_data_config
@@ -46,25 +45,6 @@ SCHEMA = "earlap.eval/1"
 
 # ---------------------------------------------------------------------------------------------
 # small helpers shared with train
-
-
-def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
-    """Write ``data`` to ``path`` via a temporary file in the same folder and ``os.replace``."""
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, p)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-        raise
-
-
-def atomic_write_text(path: str | os.PathLike, text: str) -> None:
-    atomic_write_bytes(path, text.encode("utf-8"))
 
 
 def file_sha256(path: str | os.PathLike) -> str:
@@ -157,7 +137,7 @@ class EvalResult:
         })
 
     def write_json(self, path: str | os.PathLike) -> None:
-        atomic_write_text(path, json.dumps(self.to_dict(), indent=2) + "\n")
+        atomic_write_text(path, json.dumps(self.to_dict(), indent=2) + "\n", make_parents=True)
 
     def table(self) -> str:
         head = f"{'class':<20}{'images':>8}{'labels':>8}{'P':>8}{'R':>8}{'F1':>8}{'t':>8}{'AP50':>8}{'AP50-95':>9}"

@@ -439,3 +439,28 @@ def test_read_scan_bad_npy_shape_and_missing(tmp_path):
         read_scan(tmp_path / "s.npy")
     with pytest.raises(UserError, match="no such scan file"):
         read_scan(tmp_path / "missing.npy")
+
+
+def test_atomic_writes_leave_old_or_new_never_half(tmp_path):
+    """calib.atomic: the one atomic-write implementation of the project."""
+    import os
+
+    from calib.atomic import atomic_open, atomic_path, atomic_write_text
+
+    target = tmp_path / "f.txt"
+    atomic_write_text(target, "old\n")
+    with pytest.raises(RuntimeError):
+        with atomic_open(target, "w") as f:
+            f.write("half")
+            raise RuntimeError("crash mid-write")
+    assert target.read_text() == "old\n"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["f.txt"]  # no temp file left behind
+    with atomic_path(tmp_path / "g.bin", suffix=".bin") as tmp:
+        tmp.write_bytes(b"new")
+        assert not (tmp_path / "g.bin").exists()
+    assert (tmp_path / "g.bin").read_bytes() == b"new"
+    umask = os.umask(0)
+    os.umask(umask)
+    assert (target.stat().st_mode & 0o777) == (0o644 & ~umask)  # not mkstemp's 0600
+    with pytest.raises(UserError, match="does not exist"):
+        atomic_write_text(tmp_path / "missing" / "x.txt", "x")

@@ -1,0 +1,115 @@
+"""Atomic file writes: the one implementation every package uses.
+
+A file is written to a temporary name in the target's own folder, flushed and fsynced, given
+the permissions a plain ``open()`` would have given (``mkstemp`` makes 0600), renamed over the
+target with ``os.replace`` and the folder fsynced, so a reader sees the old file or the new one,
+never half of one, and a crash or an exception leaves at most nothing behind.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import pathlib
+import tempfile
+from collections.abc import Iterator
+
+from calib.errors import UserError
+
+
+def default_file_mode(executable: bool = False) -> int:
+    """0644 (0755) less the process umask: what ``open()`` would have given."""
+    umask = os.umask(0)
+    os.umask(umask)
+    return (0o755 if executable else 0o644) & ~umask
+
+
+def fsync_dir(path: str | os.PathLike) -> None:
+    """Make a rename in ``path`` durable (a no-op where directories cannot be opened)."""
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def _parent(path: pathlib.Path, make_parents: bool) -> pathlib.Path:
+    parent = path.parent if str(path.parent) else pathlib.Path(".")
+    if make_parents:
+        parent.mkdir(parents=True, exist_ok=True)
+    elif not parent.is_dir():
+        raise UserError(f"{path}: folder {parent} does not exist; create it or choose another output path")
+    return parent
+
+
+@contextlib.contextmanager
+def atomic_path(
+    path: str | os.PathLike, *, perm: int | None = None, make_parents: bool = False, suffix: str = ".tmp"
+) -> Iterator[pathlib.Path]:
+    """Yield a temporary path beside ``path``; when the block succeeds it becomes ``path``.
+
+    For writers that insist on a file name (``onnx.save``, ``cv2.imwrite``: give a ``suffix`` that
+    keeps the extension they look at). The writer must have closed the file when the block ends.
+    """
+    path = pathlib.Path(path)
+    parent = _parent(path, make_parents)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix, dir=parent)
+    os.close(fd)
+    try:
+        yield pathlib.Path(tmp)
+        with open(tmp, "rb+") as f:
+            os.fsync(f.fileno())
+        os.chmod(tmp, default_file_mode() if perm is None else perm)
+        os.replace(tmp, path)
+        fsync_dir(parent)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+
+
+@contextlib.contextmanager
+def atomic_open(
+    path: str | os.PathLike,
+    mode: str = "wb",
+    *,
+    perm: int | None = None,
+    make_parents: bool = False,
+    encoding: str | None = None,
+):
+    """``open(path, mode)`` that only replaces ``path`` when the block completes without error."""
+    if mode not in ("w", "wb", "wt"):
+        raise ValueError(f"atomic_open writes whole files; mode must be 'w' or 'wb', not {mode!r}")
+    path = pathlib.Path(path)
+    parent = _parent(path, make_parents)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=parent)
+    try:
+        if "b" in mode:
+            f = os.fdopen(fd, "wb")
+        else:
+            f = os.fdopen(fd, "w", encoding=encoding or "utf-8")
+        with f:
+            yield f
+            f.flush()
+            os.fsync(f.fileno())
+        os.chmod(tmp, default_file_mode() if perm is None else perm)
+        os.replace(tmp, path)
+        fsync_dir(parent)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes, *, perm: int | None = None, make_parents: bool = False) -> None:
+    with atomic_open(path, "wb", perm=perm, make_parents=make_parents) as f:
+        f.write(data)
+
+
+def atomic_write_text(path: str | os.PathLike, text: str, *, perm: int | None = None, make_parents: bool = False) -> None:
+    atomic_write_bytes(path, text.encode("utf-8"), perm=perm, make_parents=make_parents)
