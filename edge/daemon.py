@@ -41,6 +41,7 @@ from pathlib import Path
 
 import numpy as np
 
+from calib.atomic import atomic_write_text
 from calib.errors import UserError
 from calib._cli import StderrHandler
 from edge.config import DaemonConfig, resolve_path
@@ -100,24 +101,48 @@ def setup_logging(fmt: str = "text", level: str = "info", file: Path | None = No
 
 
 class ScanBuffer:
-    """The last ``n`` LiDAR scans; ``nearest(stamp, max_age)`` is the one closest in time."""
+    """The last ``n`` LiDAR scans; ``nearest(stamp, max_age)`` is the one closest in time.
+
+    ``nearest(..., wait_s=...)`` waits (bounded) when no scan is near enough yet but one still may
+    come: a sweep is published after it ends, so a frame can reach the pipeline before the scan of
+    its own moment does (at start-up, or behind a late driver). It never waits when a near-enough
+    scan is there, nor once a scan newer than ``stamp + max_age`` has arrived.
+    """
 
     def __init__(self, n: int = 8):
         self._scans: deque[Scan] = deque(maxlen=n)
-        self._lock = threading.Lock()
+        self._cond = threading.Condition()
+        self._closed = False
 
     def add(self, scan: Scan) -> None:
-        with self._lock:
+        with self._cond:
             self._scans.append(scan)
+            self._cond.notify_all()
 
-    def nearest(self, stamp: float, max_age_s: float) -> Scan | None:
-        with self._lock:
-            best = None
-            for s in self._scans:
-                d = abs(s.stamp - stamp)
-                if d <= max_age_s and (best is None or d < abs(best.stamp - stamp)):
-                    best = s
-            return best
+    def close(self) -> None:
+        """Wake every waiter for good (shutdown)."""
+        with self._cond:
+            self._closed = True
+            self._cond.notify_all()
+
+    def _nearest(self, stamp: float, max_age_s: float) -> Scan | None:
+        best = None
+        for s in self._scans:
+            d = abs(s.stamp - stamp)
+            if d <= max_age_s and (best is None or d < abs(best.stamp - stamp)):
+                best = s
+        return best
+
+    def nearest(self, stamp: float, max_age_s: float, wait_s: float = 0.0) -> Scan | None:
+        deadline = time.monotonic() + wait_s
+        with self._cond:
+            while True:
+                best = self._nearest(stamp, max_age_s)
+                newest = max((s.stamp for s in self._scans), default=-math.inf)
+                left = deadline - time.monotonic()
+                if best is not None or self._closed or left <= 0 or newest > stamp + max_age_s:
+                    return best
+                self._cond.wait(left)
 
     def __len__(self) -> int:
         return len(self._scans)
@@ -136,20 +161,8 @@ def _iou(a, b) -> float:
 
 
 def _atomic_write_json(path: Path, data: dict) -> None:
-    import tempfile
-
     text = json.dumps(data, indent=1, default=lambda v: None if isinstance(v, float) and not math.isfinite(v) else str(v))
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text + "\n")
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    atomic_write_text(path, text + "\n")
 
 
 def _finite(v):
@@ -705,7 +718,8 @@ class Daemon:
         ranges = None
         finder = self.finders.get(cam)
         if finder is not None:
-            scan = self.scans.nearest(dets.stamp, self.cfg.filters.range.max_scan_age_s)
+            rcfg = self.cfg.filters.range
+            scan = self.scans.nearest(dets.stamp, rcfg.max_scan_age_s, wait_s=rcfg.scan_wait_s)
             if scan is None:
                 self.count("no_scan", detail=f"no LiDAR scan within {self.cfg.filters.range.max_scan_age_s} s of {dets.stamp:.3f}")
             else:
@@ -930,6 +944,7 @@ class Daemon:
                 stuck.append(s.info.name)
         if stuck:
             self.count("stuck_streams", len(stuck), detail=f"stream(s) {', '.join(stuck)} did not stop (blocked driver); left behind")
+        self.scans.close()  # a pipeline waiting for a scan that no stream will deliver now
         if pipe is not None:
             pipe.join(timeout=60)
         flushed = None

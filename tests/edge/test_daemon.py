@@ -76,6 +76,25 @@ def test_scan_buffer_nearest():
     assert b.nearest(0.9, 0.1) is None
 
 
+def test_scan_buffer_waits_for_a_scan_still_to_come():
+    b = ScanBuffer(4)
+    b.add(Scan(0.9, 0, np.zeros((1, 3), np.float32)))
+    late = threading.Timer(0.05, lambda: b.add(Scan(1.0, 1, np.zeros((1, 3), np.float32))))
+    t0 = time.monotonic()
+    late.start()
+    got = b.nearest(1.0, 0.05, wait_s=2.0)  # the frame came before its scan: wait for it
+    assert got is not None and got.stamp == 1.0 and time.monotonic() - t0 < 1.5
+    # a scan newer than stamp + max_age already came: nothing can match any more, no wait
+    t0 = time.monotonic()
+    assert b.nearest(0.5, 0.05, wait_s=2.0) is None and time.monotonic() - t0 < 0.5
+    # bounded wait when nothing comes, and close() wakes waiters at once
+    t0 = time.monotonic()
+    assert b.nearest(2.0, 0.05, wait_s=0.1) is None and 0.09 <= time.monotonic() - t0 < 1.0
+    threading.Timer(0.05, b.close).start()
+    t0 = time.monotonic()
+    assert b.nearest(3.0, 0.05, wait_s=5.0) is None and time.monotonic() - t0 < 2.0
+
+
 def test_json_log_lines():
     rec = logging.LogRecord("edge.x", logging.WARNING, "f.py", 1, "camera %s stalled", ("front",), None)
     rec.camera = "front"
