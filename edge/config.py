@@ -72,9 +72,9 @@ class RangeSection(_Model):
                                "(the LiDAR driver publishes a sweep after it ends); 0: never wait")
     min_points: int = Field(3, ge=1, description="a box with fewer in-box points used has no range (bearing only)")
     percentile: float = Field(20.0, ge=0, le=100)
-    bin_m: float = Field(0.15, gt=0)
+    bin_m: float = Field(0.2, gt=0, description="histogram bin of the mode/cluster estimators (docs/hotpath.md: measured best)")
     window_bins: int = Field(3, ge=1)
-    cluster_frac: float = Field(0.15, ge=0, le=1)
+    cluster_frac: float = Field(0.25, ge=0, le=1)
     cluster_min: int = Field(3, ge=1)
     scans_kept: int = Field(20, ge=1, le=100, description="recent scans kept for the lookup (2 s at 10 Hz)")
 

@@ -99,11 +99,12 @@ filters:
     enabled: true
     estimator: cluster          # mean (the paper) | median | percentile | mode | cluster
     max_scan_age_s: 0.15        # the scan nearest the frame's stamp, if within this (motion-compensated)
+    scan_wait_s: 0.25           # wait this long for a scan still to come (a sweep is published after it ends)
     min_points: 3               # fewer in-box points used: no range (bearing only)
     percentile: 20.0
-    bin_m: 0.15
+    bin_m: 0.2
     window_bins: 3
-    cluster_frac: 0.15
+    cluster_frac: 0.25
     cluster_min: 3
     scans_kept: 20              # recent scans kept (the pipeline may lag the cameras)
   size:                         # g_size (edge.size)
