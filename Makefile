@@ -11,7 +11,7 @@ DEMO_ARGS ?=
 .PHONY: demo test bench venv clean-venv help
 
 help:
-	@echo "make demo   - set up .venv and run the demo (see README)"
+	@echo "make demo   - set up .venv and run the daemon demo: 60 s on the synthetic rig (see README)"
 	@echo "make test   - set up .venv and run the test suite"
 	@echo "make bench  - set up .venv and run the benchmark suite (edge-bench run)"
 
@@ -27,7 +27,8 @@ $(STAMP): pyproject.toml
 venv: $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/edge-models demo $(DEMO_ARGS)
+	@# The on-robot daemon for 60 s on the synthetic rig with the committed demo bundle (docs/daemon.md).
+	$(BIN)/python -m edge.demo --duration 60 $(DEMO_ARGS)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
