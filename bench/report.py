@@ -258,7 +258,7 @@ def render_markdown(results: dict) -> str:
 
 def readme_section(results: dict, results_dir: str | os.PathLike, relative_to: str | os.PathLike) -> str:
     """The README block: headline, the default model's stage table at all threads / batch 1,
-    feasibility, the e2e line and the plots; links relative to ``relative_to`` (the README's folder)."""
+    the hot path, feasibility, the e2e line and the plots; links relative to ``relative_to`` (the README's folder)."""
     rel = Path(os.path.relpath(Path(results_dir).resolve(), Path(relative_to).resolve())).as_posix()
     m = results["machine"]
     from bench.machine import describe
@@ -278,6 +278,9 @@ def readme_section(results: dict, results_dir: str | os.PathLike, relative_to: s
                 L += [f"Detector stages, {model} {_size(imgsz)}, {results.get('thread_labels', {}).get(str(t), t)} threads, batch 1; "
                       f"weights: {results['settings'].get('weights_note')}.", "",
                       stage_table(pick, any(r.get("map50") is not None for r in pick)), ""]
+    if results.get("hotpath"):
+        L += ["Hot path per call, one thread (ours in bold; '% of one core' at the robot's call rates):", "",
+              hotpath_table(results["hotpath"]), ""]
     feas = results.get("feasibility") or {}
     if feas.get("rows"):
         L += ["Feasibility of 5 cameras x 5 Hz (the scheduler's own arithmetic on measured latencies):", "",
