@@ -47,6 +47,18 @@ def _parent(path: pathlib.Path, make_parents: bool) -> pathlib.Path:
     return parent
 
 
+def _commit(tmp: str, path: pathlib.Path, parent: pathlib.Path, perm: int | None) -> None:
+    """The synced temporary file becomes ``path`` (open()'s permissions unless ``perm``)."""
+    os.chmod(tmp, default_file_mode() if perm is None else perm)
+    os.replace(tmp, path)
+    fsync_dir(parent)
+
+
+def _discard(tmp: str) -> None:
+    with contextlib.suppress(FileNotFoundError):
+        os.unlink(tmp)
+
+
 @contextlib.contextmanager
 def atomic_path(
     path: str | os.PathLike, *, perm: int | None = None, make_parents: bool = False, suffix: str = ".tmp"
@@ -64,12 +76,9 @@ def atomic_path(
         yield pathlib.Path(tmp)
         with open(tmp, "rb+") as f:
             os.fsync(f.fileno())
-        os.chmod(tmp, default_file_mode() if perm is None else perm)
-        os.replace(tmp, path)
-        fsync_dir(parent)
+        _commit(tmp, path, parent, perm)
     except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
+        _discard(tmp)
         raise
 
 
@@ -97,12 +106,9 @@ def atomic_open(
             yield f
             f.flush()
             os.fsync(f.fileno())
-        os.chmod(tmp, default_file_mode() if perm is None else perm)
-        os.replace(tmp, path)
-        fsync_dir(parent)
+        _commit(tmp, path, parent, perm)
     except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
+        _discard(tmp)
         raise
 
 
