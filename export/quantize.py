@@ -58,6 +58,14 @@ class Precision:
             raise ValueError(f"detect must be int8, int8-float-out or fp32, got {self.detect!r}")
 
 
+def _drop_unused_initializers(g) -> None:
+    """Remove the initializers no node of ``g`` reads any more."""
+    used = {i for n in g.node for i in n.input}
+    inits = [t for t in g.initializer if t.name in used]
+    del g.initializer[:]
+    g.initializer.extend(inits)
+
+
 def target_settings(target: str, per_channel_cpu: bool = True) -> dict:
     """quantize_static keyword arguments for a target."""
     from onnxruntime.quantization import QuantFormat, QuantType
@@ -192,10 +200,7 @@ def _remove_output_qdq(proto, conv_names) -> int:
     keep = [n for n in g.node if id(n) not in drop]
     del g.node[:]
     g.node.extend(keep)
-    used = {i for n in g.node for i in n.input}
-    inits = [t for t in g.initializer if t.name in used]
-    del g.initializer[:]
-    g.initializer.extend(inits)
+    _drop_unused_initializers(g)
     return len(drop)
 
 
@@ -235,10 +240,7 @@ def _drop_dead(proto) -> None:
         keep = [n for n in g.node if id(n) not in ids]
         del g.node[:]
         g.node.extend(keep)
-    used = {i for n in g.node for i in n.input}
-    inits = [t for t in g.initializer if t.name in used]
-    del g.initializer[:]
-    g.initializer.extend(inits)
+    _drop_unused_initializers(g)
 
 
 def calibration_cache(core_path, reader, cache_path, op_types) -> None:
