@@ -50,12 +50,13 @@ def test_demo_model_loads_strictly_with_the_catalogue_names():
 
 
 def test_demo_bundle_verifies_and_comes_from_the_demo_model():
+    from edge.artifacts import NAMES
     from edge.bundle import load_bundle, sha256_file
 
     b = load_bundle(BUNDLE)  # schema and every file's sha256
     info = b.info
     assert {"reference", "cpu", "tensorrt"} <= set(info.graphs)
-    assert tuple(info.model.names) == tuple(json.loads(json.dumps(list(info.model.names))))
+    assert tuple(info.model.names) == NAMES  # the daemon maps classes through the artifact catalogue
     assert set(info.thresholds) == set(info.model.names)
     assert info.input.width == 1280 and info.input.height == 768
     src = json.dumps(info.provenance)
