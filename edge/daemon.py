@@ -96,6 +96,10 @@ def setup_logging(fmt: str = "text", level: str = "info", file: Path | None = No
     return handlers
 
 
+class InfeasiblePlan(UserError):
+    """Strict mode refused to start: the measured rate plan does not fit (the message has the options)."""
+
+
 # ----------------------------------------------------------------------------------------------
 # scans by time
 
@@ -433,7 +437,7 @@ class Daemon:
             echo("  " + line)
         if not self.analysis.feasible and self.mode == "strict":
             opts = "; ".join(self.analysis.advice)
-            raise UserError(f"strict mode: the rate plan is infeasible ({self.analysis.chosen}: "
+            raise InfeasiblePlan(f"strict mode: the rate plan is infeasible ({self.analysis.chosen}: "
                             f"{1e3 * self.analysis.plan.busy_s:.1f} ms per period > budget {1e3 * self.analysis.plan.budget_s:.1f} ms); "
                             f"options: {opts}")
         return self.analysis

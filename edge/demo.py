@@ -4,7 +4,9 @@ bounded time, then the summary. What ``make demo`` runs::
     python -m edge.demo [--duration 60] [--out DIR] [--config demo.yaml] [--mode ...]
 
 The first run renders the synthetic route into the cache (minutes; see docs/daemon.md), later
-runs replay it. Exit 0 when the run completed; the bar (>= 5 Hz per camera, no gap above
+runs replay it. Strict mode by default; when this machine's measured plan is infeasible the demo
+says so and runs best-effort instead (``--mode strict`` refuses, as on a robot). Exit 0 when the
+run completed; the bar (>= 5 Hz per camera, no gap above
 220 ms) is in the printed digest and summary.json.
 """
 
@@ -28,11 +30,24 @@ def main(argv=None) -> int:
         from calib._cli import configure_logging
 
         configure_logging()
+        import logging
+
         from edge.commands import run as run_cmd
+        from edge.daemon import InfeasiblePlan
 
         ns = argparse.Namespace(config=args.config, duration=args.duration, out=args.out, mode=args.mode,
                                 log_format=None, status=args.status, metrics_port=None, no_metrics=False)
-        return run_cmd.run(ns)
+        try:
+            return run_cmd.run(ns)
+        except InfeasiblePlan as exc:
+            if args.mode is not None:  # a mode the user asked for is kept: strict refuses
+                raise
+            # The demo must run on whatever machine it is tried on; a robot's daemon.yaml keeps strict.
+            logging.getLogger("edge.demo").warning(
+                "this machine's measured plan cannot guarantee the rate (%s); the demo runs in best-effort mode "
+                "instead (guarantee: false in the summary). --mode strict refuses, as a robot's config would.", exc)
+            ns.mode = "best-effort"
+            return run_cmd.run(ns)
 
     return run_cli(_main, argv)
 

@@ -272,6 +272,22 @@ def test_strict_mode_refuses_an_infeasible_plan_with_the_options(kit, tmp_path, 
     assert not (out / "summary.json").exists() and not (out / "outbox.db").exists()
 
 
+def test_demo_falls_back_to_best_effort_only_when_no_mode_was_asked(kit, tmp_path, capsys):
+    from edge.demo import main as demo
+
+    cfg = make(kit, tmp_path, rate={"hz": 5.0, "overhead_ms": 60.0})  # infeasible on any machine
+    strict_out = tmp_path / "strict"
+    assert demo(["--config", str(cfg), "--out", str(strict_out), "--duration", "1", "--mode", "strict"]) == 2
+    assert "strict mode: the rate plan is infeasible" in capsys.readouterr().err
+    assert not (strict_out / "summary.json").exists()
+    out = tmp_path / "out"
+    assert demo(["--config", str(cfg), "--out", str(out), "--duration", "2"]) == 0
+    err = capsys.readouterr().err
+    assert "runs in best-effort mode instead" in err
+    s = json.loads((out / "summary.json").read_text())
+    assert s["mode"] == "best-effort" and s["guarantee"] is False
+
+
 def test_edge_plan_command(kit, tmp_path, capsys):
     ok = make(kit, tmp_path)
     assert cli(["plan", "--config", str(ok)]) == 0
