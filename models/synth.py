@@ -1,6 +1,6 @@
 """``edge-models synth``: render a synthetic SubT artifact dataset in upstream YOLO format.
 
-    edge-models synth --out DIR --train N --val M [--imgsz W H] [--seed S] [--workers K]
+    edge-models synth --out DIR --train N --val M [--test T] [--imgsz W H] [--seed S] [--workers K]
                       [--rig RIG] [--camera NAME ...] [--no-progress]
 
 Images come from :mod:`edge.sim` (the renderer the daemon's synthetic cameras reuse) through the
@@ -27,6 +27,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, metavar="DIR", help="output folder (must not exist)")
     p.add_argument("--train", type=int, required=True, metavar="N", help="number of training images")
     p.add_argument("--val", type=int, required=True, metavar="M", help="number of validation images")
+    p.add_argument("--test", type=int, default=0, metavar="T",
+                   help="number of test images (default 0): rendered in worlds of their own (the split index seeds "
+                        "every passage), so test never shares a passage with train or val; for reporting only")
     p.add_argument("--imgsz", type=int, nargs=2, metavar=("W", "H"), default=None,
                    help="image size (default: the camera's native size, 1280 800 for the D455 rig); "
                         "the intrinsics are scaled to it")
@@ -53,8 +56,9 @@ def run(args) -> int:
 
     n_train = _check_count("train", args.train)
     n_val = _check_count("val", args.val)
-    if n_train + n_val == 0:
-        raise UserError("--train 0 --val 0: nothing to render; ask for at least one image")
+    n_test = _check_count("test", args.test)
+    if n_train + n_val + n_test == 0:
+        raise UserError("--train 0 --val 0 --test 0: nothing to render; ask for at least one image")
     if args.seed < 0:
         raise UserError(f"--seed {args.seed}: must be >= 0")
     workers = (os.cpu_count() or 1) if args.workers is None else args.workers
@@ -92,7 +96,7 @@ def run(args) -> int:
         m = rig.cameras[n].model
         cameras[n] = m if (m.width, m.height) == (W, H) else m.scaled(W, H)
     try:
-        summary = synthesize(out, {"train": n_train, "val": n_val}, cameras, rig, seed=args.seed, workers=workers,
+        summary = synthesize(out, {"train": n_train, "val": n_val, "test": n_test}, cameras, rig, seed=args.seed, workers=workers,
                              progress=not args.no_progress,
                              extra_info={"rig_file": str(rig_path)})
     except FileExistsError:

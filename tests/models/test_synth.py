@@ -175,3 +175,21 @@ def test_a_failure_midway_leaves_nothing(tmp_path, monkeypatch):
     with pytest.raises(RuntimeError, match="boom"):
         synth(tmp_path / "set", "--train", 4, "--val", 0, "--imgsz", 96, 64, "--workers", 1)
     assert list(tmp_path.iterdir()) == []
+
+
+def test_test_split_is_rendered_in_worlds_of_its_own(tmp_path):
+    d = tmp_path / "set"
+    assert synth(d, "--train", 4, "--val", 4, "--test", 4, "--imgsz", 96, 64, "--seed", 3, "--workers", 1) == 0
+    cfg = yaml.safe_load((d / "data.yaml").read_text())
+    assert cfg["test"] == "images/test" and len(list((d / "images" / "test").glob("*.jpg"))) == 4
+
+    def passages(split):
+        rows = [json.loads(line) for line in (d / "meta" / f"{split}.jsonl").read_text().splitlines()]
+        return {(r["world"]["kind"], r["world"]["length_m"], r["world"]["half_width_m"]) for r in rows}
+
+    # every group of four images shares one dressed passage; the split index seeds it, so the test
+    # split never sees a passage of train or val (different worlds, not only other frames)
+    test, val, train = passages("test"), passages("val"), passages("train")
+    assert len(test) == 1 and not test & (val | train)
+    summary = json.loads((d / "meta" / "synth.json").read_text())
+    assert summary["counts"] == {"train": 4, "val": 4, "test": 4}
