@@ -226,7 +226,19 @@ def test_machine_id_is_stable_and_tracks_the_cpu():
 
 
 def test_peak_kernels_compute_a_real_convolution():
-    """The graphs the peaks are timed on compute the convolution (float64 numpy reference)."""
+    """The graphs the peaks are timed on compute the convolution (float64 numpy reference).
+
+    int8: the check is of the graph, not of the CPU's int8 kernels. onnxruntime runs U8S8 on
+    AVX2/AVX-512 without VNNI with VPMADDUBSW, which adds two u8 x s8 products into a *saturating*
+    int16 (255 * 127 * 2 = 64,770 > 32,767), so with full-range activations the result is off by
+    a couple of output steps on those CPUs and exact with VNNI (onnxruntime's quantization docs).
+    The activations are therefore drawn from [0, 127]: with the graph's weights in [-127, 127] a
+    pair is at most 2 * 127 * 127 = 32,258 <= 32,767 in magnitude, so no CPU saturates and every
+    kernel's int32 accumulator equals the exact sum. What is left is requantization, one float
+    multiply of that sum by x_scale * w_scale / y_scale and a round to nearest: a value within a
+    float rounding of a .5 tie may go either way, hence 1 step allowed. A wrong graph (here a
+    flipped kernel) is 4-7 steps off on these inputs, and the reference spans about 10 steps.
+    """
     import onnxruntime as ort
 
     from bench.peaks import Kernel, conv_graph, measure_peak
@@ -253,11 +265,18 @@ def test_peak_kernels_compute_a_real_convolution():
         if prec == "fp32":
             x = rng.random((1, 3, 5, 6), dtype=np.float32)
             y = sess.run(None, {"x": x})[0]
-            np.testing.assert_allclose(y, conv(x, w), rtol=1e-4, atol=1e-5)
+            # any float32 summation order (blocked, FMA, threads) of a K-term dot product is within
+            # gamma_K * sum|w x| of the exact value, gamma_K = K u / (1 - K u), u = 2**-24, K = 27
+            # (Higham, Accuracy and Stability, 3.1); measured 0.9 u * sum|w x|, one weight 1 % off: 500x the bound
+            kk, u = 3 * 3 * 3, 2.0 ** -24
+            mag = conv(x, np.abs(w))  # sum |w| x, x >= 0
+            assert np.all(np.abs(y - conv(x, w)) <= kk * u / (1 - kk * u) * mag)
         else:
-            x = rng.integers(0, 256, (1, 3, 5, 6), dtype=np.uint8)
+            assert np.abs(w.astype(np.int64)).max() <= 127  # what the no-saturation bound above assumes
+            x = rng.integers(0, 128, (1, 3, 5, 6), dtype=np.uint8)  # [0, 127]: no int16 pair can saturate
             y = sess.run(None, {"x": x})[0].astype(np.int64)
             ref = np.clip(np.round(conv(x, w) * (1 / 255.0) * 1e-3 / 0.05) + 128, 0, 255)
+            assert np.ptp(ref) >= 6  # the outputs vary enough for the 1-step bound to mean something
             assert np.abs(y - ref).max() <= 1
     r = measure_peak(k, "int8", 1, runs=2)
     assert r["gmacs"] == pytest.approx(k.macs / 1e9) and r["gmac_s"] > 0 and r["ms"]["n"] == 2
