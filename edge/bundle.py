@@ -3,13 +3,22 @@
 A bundle is a directory::
 
     DIR/bundle.json          schema-versioned description (this module validates it)
-    DIR/*.onnx               one graph per target (fp32 reference, int8 cpu, int8 tensorrt)
+    DIR/*.onnx               the graphs: per input size (a *rung* of the ladder) an fp32 reference,
+                             one or more int8 cpu forms and an int8 tensorrt graph
     DIR/tensorrt/...         build script, calibration cache (optional)
     DIR/report.md            what each export stage cost and kept
 
 ``bundle.json`` names every file with its sha256; the robot refuses a bundle whose files do not
 match, whose schema it does not know, or whose keys are missing. export/ writes bundles with
 :func:`write_bundle_json`; edge/ reads them with :func:`load_bundle`.
+
+Schema 2 (this runtime also reads 1): every graph may carry its own input size (``width``,
+``height``; a bundle with graphs at several sizes is a *ladder*), the INT8 ``form`` of a cpu graph
+and the instruction sets it is right for (``isa``, names from :data:`edge.isa.ISA_NAMES`), the
+accuracy measured at export (``accuracy``) and the per-class thresholds fitted for it. A schema-1
+cpu graph is labelled on load from its recorded form (U8S8: right for CPUs with VNNI or ARM64).
+``selection.max_drop_points`` says how far below its rung's fp32 graph an INT8 graph's recorded
+mAP50 may be for the detector to consider it (edge.detector).
 """
 
 from __future__ import annotations
@@ -18,19 +27,23 @@ import hashlib
 import json
 import os
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from calib.atomic import atomic_write_text
 from calib.errors import UserError
+from edge.isa import INT8_FORMS, ISA_NAMES, form_isa
 
 SCHEMA = "earlap-bundle"
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
+READS = (1, 2)  # schema versions this runtime reads
 BUNDLE_FILE = "bundle.json"
 
 InputFormat = Literal["float32_nchw", "uint8_nhwc"]
 Precision = Literal["fp32", "fp16", "int8"]
+IsaName = Literal[ISA_NAMES]  # type: ignore[valid-type]
+Form = Literal[("fp32", "fp16", "trt_s8s8") + INT8_FORMS]  # type: ignore[valid-type]
 
 
 class _Strict(BaseModel):
@@ -41,6 +54,18 @@ class FileEntry(_Strict):
     file: str  # relative to the bundle directory
     sha256: str = Field(pattern=r"^[0-9a-f]{64}$")
     bytes: int = Field(ge=0)
+
+
+class Accuracy(_Strict):
+    """What a graph scored at export (COCO mAP through the robot's post-processing)."""
+
+    split: str  # the dataset split ("val" chooses graphs; "test" is for reporting)
+    images: int = Field(ge=1)
+    map50: float = Field(ge=0, le=1)
+    map50_95: float = Field(ge=0, le=1)
+    # how the export host computed it: "fused" (onnxruntime's kernels, exact on that host) or
+    # "qdq-reference" (Q/DQ evaluated as float arithmetic, what a host where the form is exact computes)
+    evaluated_as: Literal["fused", "qdq-reference"] = "fused"
 
 
 class GraphEntry(FileEntry):
@@ -55,13 +80,34 @@ class GraphEntry(FileEntry):
     batch: int = Field(1, ge=1)  # static batch of the graph
     quantization: dict[str, Any] = Field(default_factory=dict)  # how it was quantized (for int8)
     fp32_layers: list[str] = Field(default_factory=list)  # layers that stayed in float
+    width: int | None = Field(None, gt=0)  # input size of this graph; None: the bundle's input
+    height: int | None = Field(None, gt=0)
+    form: Form | None = None  # numeric form: fp32, an INT8 cpu form (edge.isa.INT8_FORMS), trt_s8s8
+    isa: list[IsaName] = Field(default_factory=list)  # instruction sets this graph is right for; [] any
+    accuracy: Accuracy | None = None
+    thresholds: dict[str, float] = Field(default_factory=dict)  # per-class t_l for this graph; {} the bundle's
+
+    @model_validator(mode="after")
+    def _check_size(self):
+        if (self.width is None) != (self.height is None):
+            raise ValueError("give both width and height, or neither")
+        for name, t in self.thresholds.items():
+            if not 0.0 <= t <= 1.0:
+                raise ValueError(f"threshold for {name!r} is {t}, must be in [0, 1]")
+        return self
+
+
+class Selection(_Strict):
+    """How the detector may choose among a rung's graphs."""
+
+    max_drop_points: float = Field(0.5, ge=0, le=100)  # INT8 mAP50 at most this far (x100) below fp32's
 
 
 class ModelInfo(_Strict):
     cfg: str
     nc: int = Field(ge=1)
     names: list[str]
-    strides: list[int]
+    strides: list[Annotated[int, Field(gt=0)]]
     anchors_px: list[list[list[float]]]  # (nl, na, 2) anchor sizes in input pixels
     act: Literal["silu", "relu"]
     params: int = Field(ge=0)
@@ -98,6 +144,7 @@ class BundleInfo(_Strict):
     graphs: dict[str, GraphEntry]
     thresholds: dict[str, float]  # f1: per-class confidence thresholds t_l
     nms: NmsInfo = Field(default_factory=NmsInfo)
+    selection: Selection = Field(default_factory=Selection)
     files: dict[str, FileEntry] = Field(default_factory=dict)  # other hashed files (scripts, caches)
     provenance: dict[str, Any] = Field(default_factory=dict)
     stages: list[dict[str, Any]] = Field(default_factory=list)  # one row per export stage
@@ -106,8 +153,8 @@ class BundleInfo(_Strict):
 
     @model_validator(mode="after")
     def _check(self):
-        if self.schema_version != SCHEMA_VERSION:
-            raise ValueError(f"schema_version {self.schema_version} is not supported (this runtime reads {SCHEMA_VERSION})")
+        if self.schema_version not in READS:
+            raise ValueError(f"schema_version {self.schema_version} is not supported (this runtime reads {READS})")
         if not self.graphs:
             raise ValueError("no graphs")
         unknown = sorted(set(self.thresholds) - set(self.model.names))
@@ -116,6 +163,19 @@ class BundleInfo(_Strict):
         for name, t in self.thresholds.items():
             if not 0.0 <= t <= 1.0:
                 raise ValueError(f"threshold for {name!r} is {t}, must be in [0, 1]")
+        for key, g in self.graphs.items():
+            bad = sorted(set(g.thresholds) - set(self.model.names))
+            if bad:
+                raise ValueError(f"graphs.{key}.thresholds: unknown classes {bad}")
+            w, h = g.width or self.input.width, g.height or self.input.height
+            for s in self.model.strides:
+                if w % s or h % s:
+                    raise ValueError(f"graphs.{key}: input {w}x{h} is not a multiple of stride {s}")
+            if g.target == "cpu" and g.precision == "int8" and not g.isa and g.form is None:
+                # schema 1: label the graph from the form it recorded (U8S8 before schema 2)
+                form = str(g.quantization.get("form", "U8S8")).lower()
+                g.form = form if form in INT8_FORMS else "u8s8"
+                g.isa = form_isa(g.form)
         return self
 
 
@@ -135,6 +195,21 @@ class Bundle:
         import numpy as np
 
         return np.array([self.info.thresholds.get(n, default) for n in self.info.model.names], dtype=np.float32)
+
+    def size(self, entry: GraphEntry) -> tuple[int, int]:
+        """(width, height) of a graph's input."""
+        return (entry.width or self.info.input.width, entry.height or self.info.input.height)
+
+    def rungs(self) -> list[tuple[int, int]]:
+        """The input sizes of the ladder, largest first (one entry for a bundle without a ladder)."""
+        sizes = {self.size(g) for g in self.info.graphs.values()}
+        return sorted(sizes, key=lambda wh: (-wh[0] * wh[1], -wh[0]))
+
+    def graphs_at(self, size: tuple[int, int]) -> dict[str, GraphEntry]:
+        return {k: g for k, g in self.info.graphs.items() if self.size(g) == tuple(size)}
+
+    def key_of(self, entry: GraphEntry) -> str:
+        return next(k for k, g in self.info.graphs.items() if g is entry)
 
     def graph(self, target: str = "cpu") -> GraphEntry:
         """The graph for a target: that target's own graph, else the fp32 reference."""
@@ -197,9 +272,9 @@ def load_bundle(root: str | os.PathLike, verify: bool = True) -> Bundle:
     if raw.get("schema") != SCHEMA:
         raise UserError(f"{meta}: schema is {raw.get('schema')!r}, expected {SCHEMA!r}")
     version = raw.get("schema_version")
-    if version != SCHEMA_VERSION:
+    if version not in READS:
         raise UserError(
-            f"{meta}: schema_version {version!r} is not supported by this runtime (it reads {SCHEMA_VERSION}); "
+            f"{meta}: schema_version {version!r} is not supported by this runtime (it reads {', '.join(map(str, READS))}); "
             "rebuild the bundle with a matching edge-export"
         )
     try:

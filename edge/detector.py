@@ -13,10 +13,20 @@ frames into preallocated batch slots (``edge.preprocess``), runs the graph in ch
 batch (the last chunk padded), decodes, applies the per-class thresholds and class-aware NMS
 (``edge.postprocess``) and maps boxes back to source pixels.
 
-Targets: ``cpu`` (the bundle's CPU INT8 graph, else its fp32 reference; CPU provider),
-``reference`` (the fp32 graph on CPU), ``tensorrt`` (the TensorRT QDQ graph on onnxruntime's
-TensorRT EP, CUDA EP for the rest), ``cuda`` (the fp32 graph on the CUDA EP). ``providers``
-overrides the execution providers; ``backend="tensorrt"`` runs a native TensorRT engine instead.
+Targets: ``cpu`` (the fastest graph of the rung that is right for this CPU, see below; CPU
+provider), ``reference`` (the fp32 graph on CPU), ``tensorrt`` (the TensorRT QDQ graph on
+onnxruntime's TensorRT EP, CUDA EP for the rest), ``cuda`` (the fp32 graph on the CUDA EP).
+``providers`` overrides the execution providers; ``backend="tensorrt"`` runs a native TensorRT
+engine instead. ``graph="KEY"`` pins one graph of the bundle; ``size=(W, H)`` picks a rung of a
+ladder bundle (default: the bundle's main input size).
+
+Choosing the cpu graph (:func:`cpu_candidates`): among the rung's cpu graphs and its fp32
+reference, a graph is a candidate when it is right for this CPU (its ``isa`` label names one of the
+host's instruction sets, :func:`edge.isa.host_isa`; an INT8 form that may saturate here is not)
+and the bundle vouches for its accuracy (its recorded mAP50 is at most
+``selection.max_drop_points`` below the rung's fp32 graph). With more than one candidate each is
+timed (a few runs after a warm-up) and the fastest is kept: FP32 when no INT8 form is faster on
+this CPU. What was chosen and why is logged and kept in ``selection`` (the daemon's summary).
 
 A Detector is not thread-safe: one per inference thread.
 """
@@ -35,6 +45,8 @@ from calib.errors import UserError
 from edge.backends.base import Runner, TensorSpec
 from edge.backends.ort import OrtSessionLoader, TensorRTOptions
 from edge.bundle import Bundle, GraphEntry, load_bundle
+from edge.isa import describe as describe_isa
+from edge.isa import host_isa
 from edge.letterbox import Letterbox
 from edge.postprocess import postprocess
 from edge.preprocess import Preprocessor, check_image
@@ -92,7 +104,7 @@ def _dims_match(actual: tuple, expected: tuple, free_batch: bool = True) -> bool
 def check_graph_io(runner: Runner, graph: GraphEntry, bundle: Bundle, where: str) -> tuple[tuple, tuple]:
     """The graph's input/output against bundle.json; returns (input shape, output shape) as bundle.json says."""
     info = bundle.info
-    w, h, b = info.input.width, info.input.height, graph.batch
+    (w, h), b = bundle.size(graph), graph.batch
     if graph.input_format == "uint8_nhwc":
         in_shape, in_dtype = (b, h, w, 3), np.dtype(np.uint8)
     else:
@@ -126,17 +138,48 @@ def check_graph_io(runner: Runner, graph: GraphEntry, bundle: Bundle, where: str
     return in_shape, out_shape
 
 
-def _threshold_array(bundle: Bundle, thresholds) -> np.ndarray:
+def cpu_candidates(bundle: Bundle, size: tuple[int, int], isa) -> tuple[list[str], list[dict]]:
+    """The keys of the graphs at ``size`` that the ``cpu`` target may run on a host with ``isa``
+    (fp32 reference first), and a record per graph (``key, form, precision, map50, status``)."""
+    graphs = bundle.graphs_at(size)
+    ref = next((g for g in graphs.values() if g.target == "reference"), None)
+    ref_map = ref.accuracy.map50 if ref is not None and ref.accuracy is not None else None
+    max_drop = bundle.info.selection.max_drop_points
+    host = set(isa)
+    keys, rows = [], []
+    order = sorted(graphs, key=lambda k: (graphs[k].target != "reference", k))
+    for key in order:
+        g = graphs[key]
+        if g.target not in ("cpu", "reference"):
+            continue
+        row = {"key": key, "form": g.form or g.precision, "precision": g.precision,
+               "map50": None if g.accuracy is None else round(g.accuracy.map50, 4), "status": "candidate"}
+        if g.isa and not host & set(g.isa):
+            row["status"] = f"skipped: not right for this CPU (made for {', '.join(g.isa)})"
+        elif g.precision != "fp32" and ref_map is not None and g.accuracy is not None and \
+                100.0 * (ref_map - g.accuracy.map50) > max_drop:
+            row["status"] = (f"skipped: mAP50 {g.accuracy.map50:.4f} is {100 * (ref_map - g.accuracy.map50):.2f} points below "
+                             f"the fp32 graph's (bundle allows {max_drop:g})")
+        else:
+            keys.append(key)
+        rows.append(row)
+    return keys, rows
+
+
+def _threshold_array(bundle: Bundle, thresholds, graph: GraphEntry | None = None) -> np.ndarray:
     names = bundle.names
+    if graph is not None and graph.thresholds:  # the t_l fitted for this graph (a ladder rung, a form)
+        base = np.array([graph.thresholds.get(n, t) for n, t in zip(names, bundle.threshold_array())], np.float32)
+    else:
+        base = bundle.threshold_array()
     if thresholds is None:
-        return bundle.threshold_array()
+        return base
     if isinstance(thresholds, (int, float)):
         t = np.full(len(names), float(thresholds), np.float32)
     elif isinstance(thresholds, Mapping):
         unknown = sorted(set(thresholds) - set(names))
         if unknown:
             raise UserError(f"thresholds for unknown classes {unknown}; the bundle's classes are {names}")
-        base = bundle.threshold_array()
         t = np.array([thresholds.get(n, base[i]) for i, n in enumerate(names)], np.float32)
     else:
         t = np.asarray(thresholds, dtype=np.float32).reshape(-1)
@@ -174,53 +217,105 @@ class Detector:
         optimization: str = "all",
         verify: bool = True,
         warmup: bool = True,
+        graph: str | None = None,
+        size: tuple[int, int] | None = None,
+        isa=None,
+        selection_runs: int = 5,
     ):
         if target not in TARGETS:
             raise UserError(f"unknown detector target {target!r}; use one of {', '.join(TARGETS)}")
         self.bundle = load_bundle(bundle_dir, verify=verify)
         graph_target, default_providers = TARGETS[target]
         self.target = target
-        if target == "cuda" and not any(g.target == "reference" for g in self.bundle.info.graphs.values()):
-            graph_target = "cpu"
-        self.graph = self.bundle.graph(graph_target)
+        self.isa = frozenset(isa) if isa is not None else host_isa()
         info = self.bundle.info
+        rungs = self.bundle.rungs()
+        if size is not None:
+            size = (int(size[0]), int(size[1]))
+            if size not in rungs:
+                raise UserError(f"bundle {self.bundle.root} has no graphs at {size[0]}x{size[1]} "
+                                f"(its sizes: {', '.join(f'{w}x{h}' for w, h in rungs)})")
+        main = (info.input.width, info.input.height)
+        size = size or (main if main in rungs else rungs[0])
+        self.selection: dict = {"host_isa": sorted(self.isa), "host": describe_isa(self.isa)}
+        if graph is not None:
+            if graph not in info.graphs:
+                raise UserError(f"bundle {self.bundle.root}: no graph {graph!r} (it has: {', '.join(info.graphs)}); "
+                                "fix detector.graph in the config")
+            keys = [graph]
+            g = info.graphs[graph]
+            self.selection["reason"] = "pinned by the configuration"
+            if g.isa and not self.isa & set(g.isa):
+                log.warning("detector: pinned graph %s (%s) is not labelled for this CPU (%s; labelled for %s): "
+                            "it may compute something else here", graph, g.form, describe_isa(self.isa), ", ".join(g.isa))
+        elif target == "cpu" and backend == "ort" and providers is None:
+            keys, rows = cpu_candidates(self.bundle, size, self.isa)
+            self.selection["candidates"] = rows
+            if not keys:  # nothing labelled for this CPU: the old rule (the cpu graph, else the reference)
+                keys = [self.bundle.key_of(self._by_target(size, "cpu"))]
+                self.selection["reason"] = "no graph of the bundle is labelled for this CPU"
+            elif len(keys) == 1:
+                self.selection["reason"] = "the only graph of its rung that is right for this CPU"
+        else:
+            if target == "cuda" and not any(g.target == "reference" for g in self.bundle.graphs_at(size).values()):
+                graph_target = "cpu"
+            keys = [self.bundle.key_of(self._by_target(size, graph_target))]
+
+        if backend not in ("ort", "tensorrt"):
+            raise UserError(f"unknown detector backend {backend!r}; use 'ort' (onnxruntime) or 'tensorrt' (native engine)")
+
+        def open_graph(key: str):
+            entry = info.graphs[key]
+            gpath = self.bundle.path(entry)
+            if backend == "ort":
+                trt = TensorRTOptions(
+                    fp16=trt_fp16,
+                    int8=(entry.precision == "int8") if trt_int8 is None else bool(trt_int8),
+                    cache_dir=None if trt_cache_dir is None else str(trt_cache_dir),
+                    workspace_gb=trt_workspace_gb,
+                    device_id=device_id,
+                )
+                loader = OrtSessionLoader(
+                    gpath,
+                    providers if providers is not None else default_providers,
+                    threads=threads,
+                    spinning=spinning,
+                    optimization=optimization,
+                    allow_fallback=allow_fallback,
+                    tensorrt=trt,
+                    device_id=device_id,
+                )
+            else:
+                from edge.backends.tensorrt import TensorRTLoader
+
+                eng = engine
+                if eng is None:
+                    eng = self.bundle.root / "tensorrt" / (os.path.splitext(os.path.basename(entry.file))[0] + ".engine")
+                loader = TensorRTLoader(eng, device_id=device_id)
+            runner = loader()
+            try:
+                shapes = check_graph_io(runner, entry, self.bundle, f"{self.bundle.root}/bundle.json: graphs: {entry.file}")
+            except BaseException:
+                runner.close()
+                raise
+            return entry, runner, shapes
+
+        if len(keys) == 1:
+            self.graph, self.runner, (self.input_shape, self.output_shape) = open_graph(keys[0])
+            self.selection.setdefault("reason", "the only candidate")
+        else:
+            self.graph, self.runner, (self.input_shape, self.output_shape) = self._fastest(keys, open_graph, selection_runs)
+        self.graph_key = self.bundle.key_of(self.graph)
+        self.selection["chosen"] = self.graph_key
         self.graph_path = self.bundle.path(self.graph)
         where = f"{self.bundle.root}/bundle.json: graphs: {self.graph.file}"
-
-        if backend == "ort":
-            trt = TensorRTOptions(
-                fp16=trt_fp16,
-                int8=(self.graph.precision == "int8") if trt_int8 is None else bool(trt_int8),
-                cache_dir=None if trt_cache_dir is None else str(trt_cache_dir),
-                workspace_gb=trt_workspace_gb,
-                device_id=device_id,
-            )
-            loader = OrtSessionLoader(
-                self.graph_path,
-                providers if providers is not None else default_providers,
-                threads=threads,
-                spinning=spinning,
-                optimization=optimization,
-                allow_fallback=allow_fallback,
-                tensorrt=trt,
-                device_id=device_id,
-            )
-        elif backend == "tensorrt":
-            from edge.backends.tensorrt import TensorRTLoader
-
-            if engine is None:
-                engine = self.bundle.root / "tensorrt" / (os.path.splitext(os.path.basename(self.graph.file))[0] + ".engine")
-            loader = TensorRTLoader(engine, device_id=device_id)
-        else:
-            raise UserError(f"unknown detector backend {backend!r}; use 'ort' (onnxruntime) or 'tensorrt' (native engine)")
-        self.runner: Runner = loader()
-        self.input_shape, self.output_shape = check_graph_io(self.runner, self.graph, self.bundle, where)
+        del where
 
         self.names: tuple[str, ...] = tuple(self.bundle.names)
         self.nc = info.model.nc
-        self.width, self.height = info.input.width, info.input.height
+        self.width, self.height = self.bundle.size(self.graph)
         self.batch = self.graph.batch
-        self.thresholds = _threshold_array(self.bundle, thresholds)
+        self.thresholds = _threshold_array(self.bundle, thresholds, self.graph)
         self.iou = float(info.nms.iou if iou is None else iou)
         self.max_det = int(info.nms.max_det if max_det is None else max_det)
         if not 0.0 < self.iou <= 1.0 or self.max_det < 1 or max_candidates < 1:
@@ -242,16 +337,76 @@ class Detector:
         if warmup:  # first run allocates onnxruntime's arena; also proves the output shape
             self._run(self.pre.buffer)
         log.info(
-            "detector: %s (%s, %s %s, batch %d, %dx%d) on %s",
+            "detector: %s (%s, %s %s, batch %d, %dx%d) on %s; %s",
             self.graph.file,
-            self.graph.precision,
+            self.graph.form or self.graph.precision,
             self.graph.input_format,
             self.graph.channels,
             self.batch,
             self.width,
             self.height,
             self.runner.name,
+            self.selection_line(),
         )
+
+    def _by_target(self, size, target: str) -> GraphEntry:
+        """The rung's graph for ``target`` (its own, else for ``cpu`` the fp32 reference)."""
+        graphs = self.bundle.graphs_at(size)
+        for want in (target, "reference") if target == "cpu" else (target,):
+            for g in graphs.values():
+                if g.target == want:
+                    return g
+        raise UserError(
+            f"bundle {self.bundle.root} has no graph for target {target!r} at {size[0]}x{size[1]} "
+            f"(it has: {', '.join(graphs)}); rebuild it with edge-export build --targets ..."
+        )
+
+    def _fastest(self, keys, open_graph, runs: int):
+        """Open and time each candidate (median of ``runs`` after two warm-ups); keep the fastest."""
+        rows = {r["key"]: r for r in self.selection.get("candidates", [])}
+        best = None
+        for key in keys:
+            entry, runner, shapes = open_graph(key)
+            dtype = np.uint8 if entry.input_format == "uint8_nhwc" else np.float32
+            x = np.full(shapes[0], 114 if dtype == np.uint8 else 114 / 255.0, dtype)
+            ts = []
+            for i in range(2 + max(1, runs)):
+                t0 = time.perf_counter()
+                runner.run(x)
+                if i >= 2:
+                    ts.append(time.perf_counter() - t0)
+            ms = 1e3 * float(np.median(ts))
+            if key in rows:
+                rows[key]["median_ms"] = round(ms, 3)
+            if best is None or ms < best[0]:
+                if best is not None:
+                    best[2].close()
+                best = (ms, entry, runner, shapes, key)
+            else:
+                runner.close()
+        ms, entry, runner, shapes, key = best
+        for k in keys:
+            if k in rows:
+                rows[k]["status"] = "chosen" if k == key else "slower"
+        fp32 = next((rows[k] for k in keys if k in rows and rows[k]["precision"] == "fp32"), None)
+        if entry.precision == "fp32":
+            self.selection["reason"] = "fastest on this CPU (no INT8 form right for it is faster)"
+        elif fp32 is not None and fp32.get("median_ms"):
+            self.selection["reason"] = f"fastest on this CPU ({fp32['median_ms'] / ms:.2f}x the fp32 graph)"
+        else:
+            self.selection["reason"] = "fastest on this CPU"
+        return entry, runner, shapes
+
+    def selection_line(self) -> str:
+        """One line: what was chosen, why, and what was not."""
+        sel = self.selection
+        parts = [f"chosen {sel.get('chosen')}: {sel.get('reason', '')}"]
+        for r in sel.get("candidates", []):
+            if r["key"] == sel.get("chosen"):
+                continue
+            t = f" {r['median_ms']:.1f} ms" if r.get("median_ms") is not None else ""
+            parts.append(f"{r['key']} ({r['form']}){t} {r['status']}")
+        return "; ".join(parts) + f" [CPU: {sel.get('host')}]"
 
     # ------------------------------------------------------------------ public API
 
@@ -357,6 +512,10 @@ class Detector:
         return {
             "bundle": str(self.bundle.root),
             "graph": self.graph.file,
+            "graph_key": self.graph_key,
+            "form": self.graph.form or self.graph.precision,
+            "map50": None if self.graph.accuracy is None else self.graph.accuracy.map50,
+            "selection": self.selection,
             "target": self.target,
             "precision": self.graph.precision,
             "input_format": self.graph.input_format,

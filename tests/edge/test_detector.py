@@ -542,7 +542,7 @@ def test_tampered_graph_is_refused(small_bundle):
 
 
 def test_unknown_schema_version_is_refused(small_bundle):
-    rewrite_json(small_bundle, lambda d: d.update(schema_version=2))
+    rewrite_json(small_bundle, lambda d: d.update(schema_version=99))
     one_line_user_error(lambda: Detector(small_bundle), "schema_version")
 
 
@@ -729,3 +729,97 @@ def test_end_to_end_real_tiny_yolov5(tmp_path):
         assert len(d) == int(ok.sum())
         np.testing.assert_allclose(d.scores, rs[ok], rtol=1e-5)
         np.testing.assert_allclose(d.boxes, rb[ok], atol=1e-2)
+
+
+# --------------------------------------------------------------------------- choosing a graph for the host
+
+VNNI = {"x86_64", "avx2", "avx512", "avx512_vnni"}
+AVX2 = {"x86_64", "avx2"}
+U8S8_ISA = ["avx512_vnni", "avx_vnni", "amx_int8", "arm64"]
+EXACT_ISA = ["avx2", "avx512", "avx512_vnni", "avx_vnni", "amx_int8", "arm64"]
+
+
+def acc(m):
+    return {"split": "val", "images": 10, "map50": m, "map50_95": m / 2}
+
+
+@pytest.fixture
+def forms_bundle(tmp_path):
+    """One rung with a reference and two 'INT8' cpu forms (the graphs are float stand-ins that all
+    compute the same thing; only their labels differ), plus a smaller rung."""
+    rows, rows_s = rows_for(128, 64), rows_for(64, 32)
+    c, cs = empty_const(rows), empty_const(rows_s)
+    put_box(c, 0, 64, 32, 20, 20, 0.9, 1)
+    put_box(cs, 0, 32, 16, 10, 10, 0.9, 0)
+    g, gs = make_graph(128, 64, c), make_graph(64, 32, cs)
+    return write_bundle(tmp_path / "forms", {
+        "reference": (g, {"form": "fp32", "accuracy": acc(0.50)}),
+        "cpu": (g, {"form": "u8s8", "precision": "int8", "isa": U8S8_ISA, "accuracy": acc(0.499)}),
+        "cpu_u8u8": (g, {"target": "cpu", "form": "u8u8", "precision": "int8", "isa": EXACT_ISA, "accuracy": acc(0.498)}),
+        "reference_64x32": (gs, {"form": "fp32", "width": 64, "height": 32, "accuracy": acc(0.30),
+                                 "thresholds": {"backpack": 0.6}}),
+    }, 128, 64)
+
+
+def test_cpu_target_skips_a_form_that_may_saturate_on_this_cpu(forms_bundle):
+    det = Detector(forms_bundle, threads=1, isa=AVX2)
+    sel = det.selection
+    status = {r["key"]: r["status"] for r in sel["candidates"]}
+    assert status["cpu"].startswith("skipped: not right for this CPU")
+    assert det.graph_key in ("reference", "cpu_u8u8") and status[det.graph_key] == "chosen"
+    assert sum(s == "chosen" for s in status.values()) == 1
+    assert all("median_ms" in r for r in sel["candidates"] if r["key"] != "cpu")
+    assert det.describe()["selection"]["chosen"] == det.graph_key
+    assert "cpu (u8s8)" in det.selection_line() and "no VNNI" in det.selection_line()
+
+
+def test_cpu_target_times_every_form_right_for_a_vnni_cpu(forms_bundle):
+    det = Detector(forms_bundle, threads=1, isa=VNNI)
+    timed = [r for r in det.selection["candidates"] if "median_ms" in r]
+    assert {r["key"] for r in timed} == {"reference", "cpu", "cpu_u8u8"}
+    chosen = next(r for r in timed if r["key"] == det.graph_key)
+    assert chosen["median_ms"] == min(r["median_ms"] for r in timed), timed  # (rounded medians may tie)
+
+
+def test_an_int8_form_the_bundle_does_not_vouch_for_is_skipped(forms_bundle):
+    rewrite_json(forms_bundle, lambda d: d["graphs"]["cpu_u8u8"].update(accuracy=acc(0.49)))  # 1.0 point below
+    det = Detector(forms_bundle, threads=1, isa=AVX2)
+    status = {r["key"]: r["status"] for r in det.selection["candidates"]}
+    assert "1.00 points below" in status["cpu_u8u8"] and det.graph_key == "reference"
+    assert det.selection["reason"].startswith("the only graph")
+    rewrite_json(forms_bundle, lambda d: d.update(selection={"max_drop_points": 2.0}))
+    assert Detector(forms_bundle, threads=1, isa=AVX2).selection["candidates"][-1]["status"] != "skipped"
+
+
+def test_pinned_graph_and_rungs(forms_bundle):
+    det = Detector(forms_bundle, threads=1, graph="cpu", isa=AVX2)  # pinned: used even where it is not labelled
+    assert det.graph_key == "cpu" and det.selection["reason"] == "pinned by the configuration"
+    small = Detector(forms_bundle, threads=1, size=(64, 32), isa=AVX2)
+    assert (small.graph_key, small.width, small.height) == ("reference_64x32", 64, 32)
+    assert small.thresholds[0] == pytest.approx(0.6) and small.thresholds[1] == pytest.approx(0.25)
+    frame = np.full((100, 160, 3), 100, np.uint8)
+    assert len(small([frame])[0]) >= 1
+    from edge.bundle import load_bundle
+
+    assert load_bundle(forms_bundle).rungs() == [(128, 64), (64, 32)]
+    one_line_user_error(lambda: Detector(forms_bundle, graph="cpu_s8s8"), "no graph 'cpu_s8s8'", "forms")
+    one_line_user_error(lambda: Detector(forms_bundle, size=(96, 64)), "no graphs at 96x64", "128x64, 64x32")
+
+
+def test_bundle_naming_an_unknown_instruction_set_is_refused(forms_bundle):
+    rewrite_json(forms_bundle, lambda d: d["graphs"]["cpu"].update(isa=["avx2", "avx1024"]))
+    msg = one_line_user_error(lambda: Detector(forms_bundle), "bundle.json", "graphs.cpu.isa")
+    assert "avx1024" in msg or "Input should be" in msg
+    rewrite_json(forms_bundle, lambda d: d["graphs"]["cpu"].update(isa=U8S8_ISA, width=100, height=64))
+    one_line_user_error(lambda: Detector(forms_bundle), "graphs.cpu", "stride")
+
+
+def test_a_schema_1_cpu_graph_is_labelled_from_its_recorded_form(small_bundle):
+    def to_v1(d):
+        d["schema_version"] = 1
+        d["graphs"]["cpu"].update(precision="int8", quantization={"form": "U8S8"})
+    rewrite_json(small_bundle, to_v1)
+    from edge.bundle import load_bundle
+
+    g = load_bundle(small_bundle).info.graphs["cpu"]
+    assert (g.form, g.isa) == ("u8s8", U8S8_ISA)
