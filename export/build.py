@@ -19,6 +19,8 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
+
 from calib.errors import UserError
 
 log = logging.getLogger("export.build")
@@ -34,6 +36,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--nc", type=int, metavar="N", help="number of classes for a bare state_dict")
     p.add_argument("--imgsz", type=int, nargs=2, metavar=("W", "H"), default=list(DEFAULT_IMGSZ),
                    help="static network input, multiples of the largest stride (default 1280 768)")
+    p.add_argument("--ladder", default="", metavar="WxH,...",
+                   help="also write the fp32 and cpu graphs at these smaller input sizes (rungs the daemon may choose "
+                        "to hold its rate on a slower CPU), e.g. 960x576,640x384")
     g = p.add_argument_group("pruning")
     mx = g.add_mutually_exclusive_group()
     mx.add_argument("--prune-size", type=float, metavar="R", help="remove this fraction of the parameters (e.g. 0.225)")
@@ -63,6 +68,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     q.add_argument("--int8-tolerance", type=float, default=0.5, metavar="POINTS",
                    help="auto precision: the fastest choice whose cpu INT8 mAP50 is within POINTS (x100) of the FP32 graph's (default 0.5)")
     q.add_argument("--cpu-per-tensor", action="store_true", help="cpu target: per-tensor weight scales (default per-channel)")
+    q.add_argument("--cpu-forms", default="u8s8,u8s8_rr", metavar="LIST",
+                   help="INT8 forms of the cpu graph: u8s8 (fastest with VNNI), u8s8_rr (7-bit weights: exact without VNNI), "
+                        "u8u8, s8s8 (default u8s8,u8s8_rr; docs/export.md has the measurements)")
     o = p.add_argument_group("graph")
     o.add_argument("--image-input", action="store_true", help="graphs take uint8 NHWC letterboxed frames (cast/scale/transpose inside)")
     o.add_argument("--channels", choices=["rgb", "bgr"], default="rgb", help="channel order the graphs take; bgr folds the swap into the first conv (default rgb)")
@@ -119,6 +127,24 @@ def check_args(args) -> dict:
         raise UserError(f"--opset {args.opset}: must be >= 17")
     if args.channels == "bgr" and not args.image_input:
         log.info("--channels bgr without --image-input: the float graphs take BGR planes")
+    from edge.isa import INT8_FORMS
+
+    forms = [f.strip() for f in args.cpu_forms.split(",") if f.strip()]
+    bad = [f for f in forms if f not in INT8_FORMS]
+    if bad or not forms:
+        raise UserError(f"--cpu-forms {args.cpu_forms!r}: give INT8 forms from {', '.join(INT8_FORMS)}")
+    forms = list(dict.fromkeys(forms))
+    ladder = []
+    for item in [t.strip() for t in args.ladder.split(",") if t.strip()]:
+        try:
+            lw, lh = (int(v) for v in item.lower().split("x"))
+        except ValueError:
+            raise UserError(f"--ladder {args.ladder!r}: {item!r} is not WxH (e.g. 640x384)") from None
+        if lw <= 0 or lh <= 0 or (lw, lh) == (w, h) or (lw, lh) in ladder:
+            raise UserError(f"--ladder {args.ladder!r}: {item!r} must be a positive size other than --imgsz and listed once")
+        if lw * lh > w * h:
+            raise UserError(f"--ladder {args.ladder!r}: {item!r} is larger than --imgsz {w} {h}; the ladder goes down")
+        ladder.append((lw, lh))
     if args.calib_images < 1:
         raise UserError(f"--calib-images {args.calib_images}: must be >= 1")
     if args.val_images is not None and args.val_images < 1:
@@ -136,7 +162,7 @@ def check_args(args) -> dict:
         from export.calibration import list_calibration_images
 
         calib = list_calibration_images(args.calib, args.calib_images)
-    return {"out": out, "targets": targets, "data": data, "calib": calib}
+    return {"out": out, "targets": targets, "data": data, "calib": calib, "cpu_forms": forms, "ladder": ladder}
 
 
 # --------------------------------------------------------------------------------------------------
@@ -162,14 +188,16 @@ class _Stages:
         return evaluate(model, self.data, imgsz=self.imgsz, batch=4, workers=self.workers, thresholds=False,
                         progress=self.progress, max_images=self.val_images)
 
-    def eval_graph(self, path, input_format, channels, names):
+    def eval_graph(self, path, input_format, channels, names, imgsz=None, optimization: str = "all"):
+        """mAP of a graph on val at ``imgsz`` (default the main size). ``optimization="disable"``
+        evaluates Q/DQ as float arithmetic: what the graph computes on a CPU where its form is exact."""
         from export.report import onnx_predictor
         from models.evaluate import evaluate
 
         if self.data is None:
             return None
-        pred = onnx_predictor(path, input_format, channels, threads=self.threads)
-        return evaluate(pred, self.data, imgsz=self.imgsz, batch=4, workers=self.workers, thresholds=True,
+        pred = onnx_predictor(path, input_format, channels, threads=self.threads, optimization=optimization)
+        return evaluate(pred, self.data, imgsz=tuple(imgsz or self.imgsz), batch=4, workers=self.workers, thresholds=True,
                         input_format="uint8_nhwc_bgr", progress=self.progress, max_images=self.val_images, names=names)
 
     def torch_latency(self, model):
@@ -203,16 +231,18 @@ class _Stages:
                  _f4(row["map50"]), _f4(row["map50_95"]), _f1(row["latency_ms"]), time.time() - t0)
         return row
 
-    def add_graph(self, name: str, path: Path, input_format, channels, names, params, gmacs):
+    def add_graph(self, name: str, path: Path, input_format, channels, names, params, gmacs, *, imgsz=None,
+                  checked: bool = True, exact_here: bool = True):
         from export.report import latency_ms
 
         t0 = time.time()
-        ev = self.eval_graph(path, input_format, channels, names)
+        ev = self.eval_graph(path, input_format, channels, names, imgsz, "all" if exact_here else "disable")
         row = {
             "stage": name, "kind": "onnx", "act": self.act, "params": params, "gmacs": gmacs, "file": path.name,
             "size_mb": path.stat().st_size / 1e6,
             "map50": None if ev is None else float(ev.map50), "map50_95": None if ev is None else float(ev.map),
-            "latency_ms": latency_ms(path, self.runs, self.threads), "checked": True,
+            "latency_ms": latency_ms(path, self.runs, self.threads), "checked": bool(checked),
+            "imgsz": list(imgsz or self.imgsz), "evaluated_as": "fused" if exact_here else "qdq-reference",
         }
         self.rows.append(row)
         self.evals[name] = ev
@@ -245,7 +275,10 @@ def _check_drop(stages: _Stages, max_drop: float | None) -> None:
 
 
 def _losses(rows: list[dict]) -> list[tuple[str, float]]:
-    """mAP50 change of each step, in points."""
+    """mAP50 change of each step, in points (the main input size; other rungs trade accuracy for speed
+    by design and are not export losses)."""
+    main = next((r["imgsz"] for r in rows if r.get("imgsz")), None)
+    rows = [r for r in rows if r.get("imgsz") in (None, main)]
     out = []
     by = {r["stage"]: r for r in rows}
     prev = None
@@ -271,9 +304,10 @@ def _losses(rows: list[dict]) -> list[tuple[str, float]]:
 _CANDIDATES = [("int8", "int8"), ("int8", "int8-float-out"), ("fp32", "int8-float-out"), ("fp32", "fp32")]
 
 
-def _choose_precision(args, stages: "_Stages", make, work: Path, input_format: str, names, ref_map50):
+def _choose_precision(args, stages: "_Stages", make, work: Path, input_format: str, names, ref_map50, exact: bool = True):
     """The INT8 precision (first conv, Detect convs): as given, or with ``auto`` and ``--data`` the
-    fastest candidate whose cpu-graph mAP50 is within ``--int8-tolerance`` points of the FP32 graph's.
+    fastest candidate whose cpu-graph (U8S8) mAP50 is within ``--int8-tolerance`` points of the FP32
+    graph's; ``exact`` False (U8S8 may saturate on this CPU): evaluated as the Q/DQ reference.
     Returns (Precision, search rows, {target: graph already made})."""
     from export import quantize as qz
     from export.onnx_export import save_onnx
@@ -292,7 +326,7 @@ def _choose_precision(args, stages: "_Stages", make, work: Path, input_format: s
         g = make("cpu", prec)
         path = work / "candidate.onnx"
         save_onnx(g, path)
-        ev = stages.eval_graph(path, input_format, args.channels, names)
+        ev = stages.eval_graph(path, input_format, args.channels, names, optimization="all" if exact else "disable")
         row = {"first_conv": c[0], "detect": c[1], "map50": float(ev.map50), "map50_95": float(ev.map)}
         search.append(row)
         log.info("INT8 precision candidate: first conv %s, Detect %s: mAP50 %.4f (FP32 graph %.4f)", c[0], c[1], ev.map50, ref_map50)
@@ -301,6 +335,28 @@ def _choose_precision(args, stages: "_Stages", make, work: Path, input_format: s
         if 100.0 * (ref_map50 - row["map50"]) <= args.int8_tolerance:
             return prec, search, {"cpu": g} if "cpu" in _targets(args.targets) else {}
     return best[0], search, {"cpu": best[2]} if "cpu" in _targets(args.targets) else {}
+
+
+def _accuracy(stages: "_Stages", row: dict) -> dict:
+    """``accuracy`` and ``thresholds`` of a graph entry from its stage row (nothing without --data)."""
+    ev = stages.evals.get(row["stage"])
+    if ev is None:
+        return {}
+    acc = {"split": "val", "images": int(ev.n_images), "map50": float(ev.map50), "map50_95": float(ev.map),
+           "evaluated_as": row.get("evaluated_as", "fused")}
+    return {"accuracy": acc, "thresholds": dict(ev.thresholds)}
+
+
+def _probe(path: Path):
+    """The graph's output on a fixed input (to prove a rewrite changed nothing)."""
+    from export.onnx_export import ort_session
+    from export.report import graph_input
+
+    sess = ort_session(path, threads=1)
+    name, fmt, shape = graph_input(sess)
+    rng = np.random.default_rng(0)
+    x = rng.integers(0, 256, shape, dtype=np.uint8) if fmt == "uint8_nhwc" else rng.random(shape, dtype=np.float32)
+    return sess.run(None, {name: x})[0]
 
 
 def _finetune(model, args, data, work: Path, tag: str):
@@ -327,7 +383,10 @@ def build(args) -> Path:
     from export.activation import swap_to_relu
     from export.calibration import CalibrationReader, load_letterboxed
     from export.lint import lint_model
-    from export.onnx_export import attach_image_input, check_imgsz, export_fp32, save_onnx, set_metadata, metadata, tool_version
+    from edge.bundle import file_entry
+    from edge.isa import exact_forms, form_isa, host_isa
+    from export.onnx_export import (attach_image_input, check_imgsz, export_fp32, full_check, metadata, save_onnx,
+                                    set_metadata, tool_version)
     from export.prune import count_macs, count_params, prune_to_target
     from export.report import cpu_name, render_report
 
@@ -378,48 +437,75 @@ def build(args) -> Path:
         params, gmacs = count_params(model), count_macs(model, imgsz) / 1e9
         stages.act = str(model.act)
 
-        # ---- FP32 graph --------------------------------------------------------------------------
+        # ---- the graphs, rung by rung (the main input size first) -------------------------------
         input_format = "uint8_nhwc" if args.image_input else "float32_nchw"
-        fp32_path = tmp / bw.GRAPH_FILES["reference"]
-        exp = export_fp32(model, fp32_path, imgsz, image_input=args.image_input, channels=args.channels, opset=args.opset)
-        core_path = work / "core.onnx"
-        save_onnx(exp["core"], core_path)
-        graphs = {"reference": bw.graph_entry(tmp, "reference", input_format=input_format, channels=args.channels)}
-        stages.add_graph("FP32 ONNX", fp32_path, input_format, args.channels, model.names, params, gmacs)
-        _check_drop(stages, args.max_drop)
-
-        # ---- INT8 --------------------------------------------------------------------------------
+        rungs = [imgsz] + [check_imgsz(model, r) for r in checked["ladder"]]
+        cpu_forms = checked["cpu_forms"]
+        exact_here = set(exact_forms(host_isa()))
+        graphs: dict = {}
         files: dict[str, str] = {}
         lint_report = {}
         int8_choice = None
         calib_info = None
+        precision = None
         (tmp / "tensorrt").mkdir()
         engines = []
-        if args.int8:
-            frames, bad = load_letterboxed(checked["calib"], imgsz)
-            calib_info = {"source": str(args.calib), "images": int(len(frames)), "skipped": len(bad), "method": "MinMax",
-                          "letterbox": "edge.letterbox (pad 114, linear)"}
+        exp = None
+        for ri, size in enumerate(rungs):
+            label = "" if ri == 0 else f" {size[0]}x{size[1]}"
+            key, fname = bw.graph_key("reference", None, size, imgsz)
+            fp32_path = tmp / fname
+            e = export_fp32(model, fp32_path, size, image_input=args.image_input, channels=args.channels, opset=args.opset)
+            exp = exp or e  # the main rung's export (its core feeds the TensorRT cache and the report)
+            core_path = work / f"core{bw.rung_suffix(size, imgsz)}.onnx"
+            save_onnx(e["core"], core_path)
+            row = stages.add_graph("FP32 ONNX" + label, fp32_path, input_format, args.channels, model.names, params, gmacs,
+                                   imgsz=size, checked=ri == 0)
+            graphs[key] = bw.graph_entry(tmp, key, file=fname, target="reference", size=size, form="fp32",
+                                         input_format=input_format, channels=args.channels,
+                                         **_accuracy(stages, row))
+            if ri == 0:
+                _check_drop(stages, args.max_drop)
+            if not args.int8:
+                continue
+            frames, bad = load_letterboxed(checked["calib"], size)
+            if ri == 0:
+                calib_info = {"source": str(args.calib), "images": int(len(frames)), "skipped": len(bad), "method": "MinMax",
+                              "letterbox": "edge.letterbox (pad 114, linear)"}
             reader = CalibrationReader(frames, input_format="float32_nchw", channels=args.channels)
-            cache = work / "ranges.json"
+            cache = work / f"ranges{bw.rung_suffix(size, imgsz)}.json"
             op_types = qz.OP_TYPES if model.act == "relu" else qz.OP_TYPES_SILU
-            log.info("calibrating on %d images (MinMax)", len(frames))
+            log.info("calibrating on %d images at %dx%d (MinMax)", len(frames), size[0], size[1])
             qz.calibration_cache(core_path, reader, cache, op_types)
             per_channel = not args.cpu_per_tensor
 
-            def make(target, prec):
-                g = qz.quantize_core(core_path, None, target, cache, prec, op_types=op_types, per_channel_cpu=per_channel)
-                return attach_image_input(g, fold_first_q=(target == "cpu")) if args.image_input else g
+            def make(target, prec, form="u8s8", core_path=core_path, cache=cache, op_types=op_types):
+                g = qz.quantize_core(core_path, None, target, cache, prec, op_types=op_types, per_channel_cpu=per_channel,
+                                     form=form)
+                fold = target == "cpu" and form != "s8s8"
+                return attach_image_input(g, fold_first_q=fold) if args.image_input else g
 
-            precision, search, made = _choose_precision(args, stages, make, work, input_format, model.names,
-                                                        ref_map50=stages.rows[-1]["map50"])
-            md = metadata(model, imgsz, input_format, args.channels)
-            for target in checked["targets"]:
-                q = made.get(target) or make(target, precision)
-                set_metadata(q, {**md, "quantization": json.dumps(qz.describe(target, precision, len(frames), per_channel))})
-                path = tmp / bw.GRAPH_FILES[target]
+            made = {}
+            if ri == 0:
+                precision, search, made = _choose_precision(args, stages, make, work, input_format, model.names,
+                                                            ref_map50=row["map50"], exact=("u8s8" in exact_here))
+                int8_choice = {"first_conv": precision.first_conv, "detect": precision.detect, "search": search,
+                               "tolerance_points": args.int8_tolerance}
+                if search:
+                    notes.append("INT8 precision chosen by measurement (cpu graph mAP50 on the val split): " + "; ".join(
+                        f"first conv {c['first_conv']}, Detect {c['detect']}: {c['map50']:.4f}" for c in search)
+                        + f" -> first conv {precision.first_conv}, Detect {precision.detect}")
+            md = metadata(model, size, input_format, args.channels)
+            jobs = [("cpu", f) for f in cpu_forms] if "cpu" in checked["targets"] else []
+            if ri == 0 and "tensorrt" in checked["targets"]:
+                jobs.append(("tensorrt", None))
+            for target, form in jobs:
+                q = (made.get(target) if form in (None, "u8s8") else None) or make(target, precision, form or "u8s8")
+                desc = qz.describe(target, precision, len(frames), per_channel, form or "u8s8")
+                set_metadata(q, {**md, "quantization": json.dumps(desc)})
+                gkey, gname = bw.graph_key(target, form, size, imgsz)
+                path = tmp / gname
                 save_onnx(q, path)
-                from export.onnx_export import full_check
-
                 full_check(path)
                 if target == "tensorrt":
                     problems = lint_model(q, trt_version=args.trt_version)
@@ -427,28 +513,40 @@ def build(args) -> Path:
                         raise AssertionError("the tensorrt graph fails lint: " + "; ".join(map(str, problems[:5])))
                     lint_report = {"trt_version": args.trt_version, "violations": 0}
                     engines.append({"name": "tensorrt", "onnx": path.name, "explicit": True, "int8": True})
-                graphs[target] = bw.graph_entry(tmp, target, input_format=input_format, channels=args.channels,
-                                                quantization=qz.describe(target, precision, len(frames), per_channel),
-                                                fp32_layers=qz.fp32_layers(exp["core"], precision))
-                stages.add_graph(f"INT8 {target}", path, input_format, args.channels, model.names, params, gmacs)
-            int8_choice = {"first_conv": precision.first_conv, "detect": precision.detect, "search": search,
-                           "tolerance_points": args.int8_tolerance}
-            if search:
-                notes.append("INT8 precision chosen by measurement (cpu graph mAP50 on the val split): " + "; ".join(
-                    f"first conv {c['first_conv']}, Detect {c['detect']}: {c['map50']:.4f}" for c in search)
-                    + f" -> first conv {precision.first_conv}, Detect {precision.detect}")
-            _check_drop(stages, args.max_drop)
-            # TensorRT implicit-INT8 calibration cache for the FP32 graph, and onnxruntime's tables.
-            ranges = qz.trt_cache_ranges(qz.load_ranges(cache), exp["core"], precision)
-            rename = {"images": "images_nchw"} if args.image_input else {}
-            trt.write_trt_cache(ranges, tmp / "tensorrt" / "fp32.calib", args.trt_version, rename=rename)
-            trt.write_ort_tables(cache, tmp / "tensorrt" / "ort")
-            files["tensorrt_calibration_cache"] = "tensorrt/fp32.calib"
-            for name in ("calibration.json", "calibration.flatbuffers", "calibration.cache"):
-                files[f"ort_{name.replace('.', '_')}"] = f"tensorrt/ort/{name}"
-            engines.append({"name": "reference", "onnx": "fp32.onnx", "explicit": False, "int8": True, "calib": "tensorrt/fp32.calib"})
-        else:
+                exact = target == "tensorrt" or form in exact_here
+                stage = f"INT8 {target}" + ("" if form in (None, "u8s8") else f" {form}") + label
+                grow = stages.add_graph(stage, path, input_format, args.channels, model.names, params, gmacs,
+                                        imgsz=size, checked=ri == 0, exact_here=exact)
+                graphs[gkey] = bw.graph_entry(
+                    tmp, gkey, file=gname, target=target, size=size, form=form or "trt_s8s8",
+                    isa=form_isa(form) if form else None, input_format=input_format, channels=args.channels,
+                    quantization=desc, fp32_layers=qz.fp32_layers(e["core"], precision), **_accuracy(stages, grow))
+            if ri == 0:
+                _check_drop(stages, args.max_drop)
+                # TensorRT implicit-INT8 calibration cache for the FP32 graph, and onnxruntime's tables.
+                ranges = qz.trt_cache_ranges(qz.load_ranges(cache), e["core"], precision)
+                rename = {"images": "images_nchw"} if args.image_input else {}
+                trt.write_trt_cache(ranges, tmp / "tensorrt" / "fp32.calib", args.trt_version, rename=rename)
+                trt.write_ort_tables(cache, tmp / "tensorrt" / "ort")
+                files["tensorrt_calibration_cache"] = "tensorrt/fp32.calib"
+                for name in ("calibration.json", "calibration.flatbuffers", "calibration.cache"):
+                    files[f"ort_{name.replace('.', '_')}"] = f"tensorrt/ort/{name}"
+                engines.append({"name": "reference", "onnx": "fp32.onnx", "explicit": False, "int8": True, "calib": "tensorrt/fp32.calib"})
+        if not args.int8:
             engines.append({"name": "reference", "onnx": "fp32.onnx", "explicit": False, "int8": False})
+        if len(rungs) > 1 or len(cpu_forms) > 1:
+            shared = [g["file"] for g in graphs.values() if g["target"] != "tensorrt"]
+            before = {f: _probe(tmp / f) for f in shared}
+            info_w = bw.share_weights(tmp, shared)
+            for f in shared:  # the rewritten graphs compute what they computed before, bit for bit
+                if not np.array_equal(_probe(tmp / f), before[f]):
+                    raise AssertionError(f"{f} changed when its weights moved to {bw.WEIGHTS_FILE}")
+            for g in graphs.values():
+                if g["file"] in shared:
+                    g.update(file_entry(tmp, g["file"]))
+            files["weights"] = bw.WEIGHTS_FILE
+            notes.append(f"weights shared by the {len(shared)} cpu/reference graphs: {info_w['tensors']} tensors in "
+                         f"{bw.WEIGHTS_FILE}; {info_w['bytes_before'] / 1e6:.1f} MB -> {info_w['bytes_after'] / 1e6:.1f} MB")
         trt.write_build_script(tmp / "tensorrt" / "build_engine.sh", engines, args.workspace_mib)
         files["tensorrt_build_script"] = "tensorrt/build_engine.sh"
 
@@ -495,7 +593,8 @@ def build(args) -> Path:
             "build_seconds": round(time.time() - t_start, 1),
         }
         bw.write(tmp, model=bw.model_info(model, params, gmacs), imgsz=imgsz, graphs=graphs, thresholds=thresholds,
-                 files=files, provenance=_json_clean(provenance), stages=_json_clean(stages.rows), tool_version=tool_version())
+                 files=files, provenance=_json_clean(provenance), stages=_json_clean(stages.rows), tool_version=tool_version(),
+                 selection={"max_drop_points": float(args.int8_tolerance)})
         from edge.bundle import load_bundle
 
         load_bundle(tmp, verify=True)  # what the robot will do
@@ -518,6 +617,8 @@ def _settings(args, prune_info, n_swapped, calib_info, targets, int8_choice=None
     if prune_info:
         s["pruning"] = (f"{prune_info['by']} target -{prune_info['target']:.1%}, achieved -{prune_info['achieved']:.2%} "
                         f"(uniform ratio {prune_info['ratio']:.4f}, importance {prune_info['importance']}, round_to {prune_info['round_to']})")
+    if args.ladder:
+        s["ladder"] = f"{args.imgsz[0]}x{args.imgsz[1]} (main), {args.ladder}: fp32 and cpu graphs at each; tensorrt at the main size"
     if args.relu:
         s["activation"] = f"SiLU -> ReLU ({n_swapped} modules)"
     if args.epochs:
@@ -525,6 +626,7 @@ def _settings(args, prune_info, n_swapped, calib_info, targets, int8_choice=None
     if calib_info:
         s["calibration"] = f"MinMax over {calib_info['images']} letterboxed images from {calib_info['source']}"
         s["INT8 targets"] = ", ".join(targets)
+        s["INT8 cpu forms"] = args.cpu_forms
         if int8_choice:
             how = "measured" if int8_choice["search"] else "given"
             s["INT8 precision"] = f"first conv {int8_choice['first_conv']}, Detect convs {int8_choice['detect']} ({how})"

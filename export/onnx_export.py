@@ -282,13 +282,15 @@ def full_check(path: str | os.PathLike) -> None:
     onnx.checker.check_model(str(path), full_check=True)
 
 
-def ort_session(path_or_bytes, threads: int = 2, options: dict | None = None):
+def ort_session(path_or_bytes, threads: int = 2, options: dict | None = None, optimization: str = "all"):
+    """A CPU session with the robot's session options (``edge.backends.ort.session_options``);
+    ``optimization="disable"`` runs Q/DQ nodes as float arithmetic, unfused: what a QDQ graph means,
+    independent of the CPU's integer kernels (the reference for a form that may saturate here)."""
     import onnxruntime as ort
 
-    so = ort.SessionOptions()
-    so.intra_op_num_threads = int(threads)
-    so.inter_op_num_threads = 1
-    so.log_severity_level = 3
+    from edge.backends.ort import session_options
+
+    so = session_options(int(threads), spinning=False, optimization=optimization)
     for k, v in (options or {}).items():
         so.add_session_config_entry(k, str(v))
     src = str(path_or_bytes) if isinstance(path_or_bytes, (str, os.PathLike)) else path_or_bytes

@@ -10,9 +10,17 @@ ranges (collected once, MinMax over every calibration image, kept in a JSON cach
     one DQ per Q (``DedicatedQDQPair``), ReLU kept explicit (``QDQKeepRemovableActivations``);
     only standard ai.onnx ops. :mod:`export.lint` checks every one of these rules.
 
-``cpu`` -- what onnxruntime's CPU provider runs fastest on x86 (measured, FACTS.md): QDQ U8S8:
-    uint8 asymmetric activations, int8 symmetric weights, int32 biases (onnxruntime fuses
-    DQ -> Conv -> Q into QLinearConv with VNNI kernels).
+``cpu`` -- QDQ for onnxruntime's CPU provider (it fuses DQ -> Conv -> Q into QLinearConv), in one
+    of the forms of :data:`edge.isa.INT8_FORMS` (uint8 asymmetric activations throughout):
+
+    * ``u8s8``: int8 symmetric weights; the fastest form on CPUs with VNNI (int32 accumulation),
+      but on x86 without VNNI onnxruntime runs it on VPMADDUBSW, whose int16 pair sums can
+      saturate (edge.isa);
+    * ``u8s8_rr``: the same with 7-bit weights (``reduce_range``: |w| <= 64), exact on every CPU;
+    * ``u8u8``: uint8 asymmetric weights, exact on every CPU (onnxruntime widens to int16 first);
+    * ``s8s8``: int8 activations too (onnxruntime converts it to U8S8 on x86).
+
+    Measured on an AVX2 CPU without VNNI (docs/export.md): u8s8_rr is the fastest exact form there.
 
 In both the Detect decode (sigmoid, grid, anchors: box coordinates in pixels) stays float. The
 first convolution and the Detect output convolutions can be kept in higher precision
@@ -66,8 +74,8 @@ def _drop_unused_initializers(g) -> None:
     g.initializer.extend(inits)
 
 
-def target_settings(target: str, per_channel_cpu: bool = True) -> dict:
-    """quantize_static keyword arguments for a target."""
+def target_settings(target: str, per_channel_cpu: bool = True, form: str = "u8s8") -> dict:
+    """quantize_static keyword arguments for a target (and, for ``cpu``, an INT8 form)."""
     from onnxruntime.quantization import QuantFormat, QuantType
 
     if target == "tensorrt":
@@ -81,15 +89,28 @@ def target_settings(target: str, per_channel_cpu: bool = True) -> dict:
             },
         )
     if target == "cpu":
+        if form not in CPU_FORMS:
+            raise ValueError(f"unknown cpu INT8 form {form!r}; known: {', '.join(CPU_FORMS)}")
+        act, wt, sym = CPU_FORMS[form]
         return dict(
-            quant_format=QuantFormat.QDQ, activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
-            per_channel=per_channel_cpu, reduce_range=False,
-            extra_options={"ActivationSymmetric": False, "WeightSymmetric": True},
+            quant_format=QuantFormat.QDQ, activation_type=getattr(QuantType, act), weight_type=getattr(QuantType, wt),
+            per_channel=per_channel_cpu, reduce_range=form == "u8s8_rr",
+            extra_options={"ActivationSymmetric": False, "WeightSymmetric": sym},
         )
     raise ValueError(f"unknown target {target!r}; known: {', '.join(TARGETS)}")
 
 
-def describe(target: str, precision: Precision, n_calib: int, per_channel_cpu: bool = True) -> dict:
+#: cpu form -> (activation QuantType, weight QuantType, symmetric weights)
+CPU_FORMS = {
+    "u8s8": ("QUInt8", "QInt8", True),
+    "u8s8_rr": ("QUInt8", "QInt8", True),
+    "u8u8": ("QUInt8", "QUInt8", False),
+    "s8s8": ("QInt8", "QInt8", True),
+}
+FORM_TEXT = {"u8s8": "U8S8", "u8s8_rr": "U8S8 7-bit weights (reduce_range)", "u8u8": "U8U8", "s8s8": "S8S8"}
+
+
+def describe(target: str, precision: Precision, n_calib: int, per_channel_cpu: bool = True, form: str = "u8s8") -> dict:
     """The ``quantization`` record of a bundle graph entry."""
     if target == "tensorrt":
         d = {
@@ -98,10 +119,14 @@ def describe(target: str, precision: Precision, n_calib: int, per_channel_cpu: b
             "bias": "float", "dedicated_qdq_pairs": True, "tensorrt": ">= 8.5 explicit quantization",
         }
     else:
+        act, wt, sym = CPU_FORMS[form]
+        bits = "7-bit " if form == "u8s8_rr" else ""
         d = {
-            "format": "QDQ", "calibration": "MinMax", "activations": "uint8 asymmetric per-tensor",
-            "weights": "int8 symmetric " + ("per-channel (axis 0)" if per_channel_cpu else "per-tensor"),
-            "bias": "int32", "form": "U8S8",
+            "format": "QDQ", "calibration": "MinMax",
+            "activations": ("uint8" if act == "QUInt8" else "int8") + " asymmetric per-tensor",
+            "weights": f"{bits}{'uint8' if wt == 'QUInt8' else 'int8'} {'symmetric' if sym else 'asymmetric'} "
+                       + ("per-channel (axis 0)" if per_channel_cpu else "per-tensor"),
+            "bias": "int32", "form": FORM_TEXT[form],
         }
     d.update({"calibration_images": int(n_calib), "first_conv": precision.first_conv, "detect": precision.detect})
     return d
@@ -285,7 +310,7 @@ def load_ranges(cache_path) -> dict[str, tuple[float, float]]:
 
 
 def quantize_core(core_path, out_path, target: str, cache_path, precision: Precision | None = None,
-                  op_types=None, per_channel_cpu: bool = True):
+                  op_types=None, per_channel_cpu: bool = True, form: str = "u8s8"):
     """Quantize the FP32 core graph for ``target`` with the cached ranges; returns the ModelProto."""
     import onnx
     from onnxruntime.quantization import CalibrationMethod, quantize_static
@@ -298,7 +323,7 @@ def quantize_core(core_path, out_path, target: str, cache_path, precision: Preci
         exclude += roles["first_conv"]
     if precision.detect == "fp32":
         exclude += roles["detect_convs"]
-    kw = target_settings(target, per_channel_cpu)
+    kw = target_settings(target, per_channel_cpu, form)
     with tempfile.TemporaryDirectory(prefix="quant-") as td:
         tmp = os.path.join(td, "q.onnx")
         with quiet_ort():

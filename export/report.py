@@ -91,11 +91,11 @@ def interleaved_latency(paths: dict[str, str | os.PathLike], runs: int = 10, thr
             for name, _, _, _, ts in items}
 
 
-def onnx_predictor(onnx_path, input_format: str, channels: str, threads: int = 2):
+def onnx_predictor(onnx_path, input_format: str, channels: str, threads: int = 2, optimization: str = "all"):
     """A models.evaluate callable: uint8 BGR NHWC letterboxed batch -> decoded (B, N, 5 + nc)."""
     from export.onnx_export import INPUT_NAME, ort_session, to_graph_input
 
-    sess = ort_session(onnx_path, threads=threads)
+    sess = ort_session(onnx_path, threads=threads, optimization=optimization)
 
     def predict(x: np.ndarray) -> np.ndarray:
         outs = [sess.run(None, {INPUT_NAME: to_graph_input(x[i : i + 1], input_format, channels)})[0] for i in range(len(x))]
@@ -145,9 +145,14 @@ def render_report(info: dict) -> str:
         lines.append(f"- **{k}**: {v}")
     lines.append("")
     if info.get("graphs"):
-        lines += ["## Graphs", "", "| key | file | target | precision | input | channels | layers kept float |", "|---|---|---|---|---|---|---|"]
+        lines += ["## Graphs", "", "| key | file | target | form | size | input | channels | right for | val mAP50 | layers kept float |",
+                  "|---|---|---|---|---|---|---|---|---:|---|"]
         for key, g in info["graphs"].items():
-            lines.append(f"| {key} | {g['file']} | {g['target']} | {g['precision']} | {g['input_format']} | {g['channels']} | "
+            size = f"{g['width']}x{g['height']}" if g.get("width") else f"{info['imgsz'][0]}x{info['imgsz'][1]}"
+            acc = g.get("accuracy")
+            m = f"{acc['map50']:.4f}" + (" (Q/DQ reference)" if acc.get("evaluated_as") == "qdq-reference" else "") if acc else "-"
+            lines.append(f"| {key} | {g['file']} | {g['target']} | {g.get('form') or g['precision']} | {size} | {g['input_format']} | "
+                         f"{g['channels']} | {', '.join(g.get('isa') or []) or 'any'} | {m} | "
                          f"{'; '.join(g.get('fp32_layers') or []) or '-'} |")
         lines.append("")
     if info.get("notes"):

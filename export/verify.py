@@ -58,13 +58,16 @@ def verify(root, image=None, tol: float = 0.05, threads: int = 2) -> tuple[bool,
     lines = [f"{root}: schema {info.schema_} v{info.schema_version}, {len(info.graphs)} graph(s), "
              f"{len(info.files)} other file(s): sha256 ok"]
     ok = True
-    w, h = info.input.width, info.input.height
     nc = info.model.nc
     na = len(info.model.anchors_px[0])
-    n_rows = expected_rows(info.model.strides, na, w, h)
-    frame = _frame(image, w, h)
     outs = {}
+    refs = {}  # rung size -> key of its fp32 graph
     for key, g in info.graphs.items():
+        w, h = b.size(g)
+        n_rows = expected_rows(info.model.strides, na, w, h)
+        frame = _frame(image, w, h)
+        if g.target == "reference":
+            refs[(w, h)] = key
         path = b.path(g)
         proto = onnx.load(str(path), load_external_data=False)
         md = read_metadata(proto)
@@ -92,19 +95,19 @@ def verify(root, image=None, tol: float = 0.05, threads: int = 2) -> tuple[bool,
             lines.append(f"  {key:9s} {g.file}: FAIL: " + "; ".join(problems))
         else:
             lines.append(f"  {key:9s} {g.file}: {g.precision} {g.input_format} {g.channels}: runs, output {list(y.shape)}")
-    ref = outs.get("reference")
-    if ref is not None:
+    for key, y in outs.items():
+        rk = refs.get(b.size(info.graphs[key]))
+        if rk is None or rk == key or rk not in outs:
+            continue
+        ref = outs[rk]
         sref = ref[0, :, 4:5] * ref[0, :, 5:]
-        for key, y in outs.items():
-            if key == "reference":
-                continue
-            s = y[0, :, 4:5] * y[0, :, 5:]
-            d = np.abs(s - sref)
-            obj = np.abs(y[0, :, 4] - ref[0, :, 4])
-            verdict = "ok" if float(d.mean()) <= tol else "FAIL"
-            if verdict == "FAIL":
-                ok = False
-            lines.append(f"  {key:9s} vs fp32: score |diff| mean {d.mean():.2e} max {d.max():.3f}, objectness |diff| max {obj.max():.3f}: {verdict}")
+        s = y[0, :, 4:5] * y[0, :, 5:]
+        d = np.abs(s - sref)
+        obj = np.abs(y[0, :, 4] - ref[0, :, 4])
+        verdict = "ok" if float(d.mean()) <= tol else "FAIL"
+        if verdict == "FAIL":
+            ok = False
+        lines.append(f"  {key:9s} vs {rk}: score |diff| mean {d.mean():.2e} max {d.max():.3f}, objectness |diff| max {obj.max():.3f}: {verdict}")
     return ok, lines
 
 

@@ -22,12 +22,25 @@ from export.onnx_export import ort_session, read_metadata, to_graph_input
 def test_tiny_bundle_contents(tiny_bundle, tiny_ckpt):
     b = load_bundle(tiny_bundle, verify=True)
     info = b.info
-    assert set(info.graphs) == {"reference", "cpu", "tensorrt"}
+    assert set(info.graphs) == {"reference", "cpu", "cpu_u8s8_rr", "tensorrt",
+                                "reference_160x96", "cpu_160x96", "cpu_u8s8_rr_160x96"}
+    assert b.rungs() == [(320, 192), (160, 96)]
     for key, g in info.graphs.items():
         assert g.input_format == "uint8_nhwc" and g.channels == "bgr" and (tiny_bundle / g.file).is_file()
-        md = read_metadata(onnx.load(str(tiny_bundle / g.file)))
+        md = read_metadata(onnx.load(str(tiny_bundle / g.file), load_external_data=False))
         assert json.loads(md["names"]) == info.model.names == ["box", "disc"]
+        assert g.accuracy is not None and g.accuracy.split == "val" and set(g.thresholds) <= set(info.model.names)
+        assert b.size(g) == ((160, 96) if key.endswith("_160x96") else (320, 192))
     assert info.graphs["cpu"].precision == "int8" and info.graphs["cpu"].quantization["form"] == "U8S8"
+    assert (info.graphs["cpu"].form, info.graphs["cpu_u8s8_rr"].form, info.graphs["tensorrt"].form) == ("u8s8", "u8s8_rr", "trt_s8s8")
+    assert "avx2" in info.graphs["cpu_u8s8_rr"].isa and "avx2" not in info.graphs["cpu"].isa
+    assert info.graphs["cpu_u8s8_rr"].quantization["weights"].startswith("7-bit int8")
+    assert info.selection.max_drop_points == 0.5
+    # the cpu and reference graphs keep their weights once, in weights.bin (external data); tensorrt is self-contained
+    assert info.files["weights"].file == "weights.bin"
+    total = sum((tiny_bundle / g.file).stat().st_size for g in info.graphs.values() if g.target != "tensorrt")
+    assert total < 0.2 * (tiny_bundle / "weights.bin").stat().st_size
+    assert (tiny_bundle / "int8_tensorrt.onnx").stat().st_size > (tiny_bundle / "weights.bin").stat().st_size / 4
     assert info.graphs["tensorrt"].quantization["activations"].startswith("int8 symmetric")
     assert any("decode" in s for s in info.graphs["tensorrt"].fp32_layers)
     assert info.model.act == "relu" and info.input.width == 320 and info.input.height == 192
@@ -35,7 +48,9 @@ def test_tiny_bundle_contents(tiny_bundle, tiny_ckpt):
     assert info.provenance["pruning"]["achieved"] >= 0.2 and info.provenance["pruning"]["round_to"] == 8
     assert set(info.thresholds) <= set(info.model.names)
     stages = [s["stage"] for s in info.stages]
-    assert stages == ["original", "pruned", "pruned + fine-tune", "ReLU", "ReLU + fine-tune", "FP32 ONNX", "INT8 cpu", "INT8 tensorrt"]
+    assert stages == ["original", "pruned", "pruned + fine-tune", "ReLU", "ReLU + fine-tune", "FP32 ONNX", "INT8 cpu",
+                      "INT8 cpu u8s8_rr", "INT8 tensorrt", "FP32 ONNX 160x96", "INT8 cpu 160x96", "INT8 cpu u8s8_rr 160x96"]
+    assert [s["checked"] for s in info.stages[5:]] == [True] * 4 + [False] * 3  # the smaller rung is not an export loss
     assert all(s["map50"] is not None for s in info.stages)  # every stage evaluated
     report = (tiny_bundle / "report.md").read_text()
     for s in stages:
@@ -53,7 +68,7 @@ def test_tiny_bundle_graphs_lint_and_verify(tiny_bundle, capsys):
     capsys.readouterr()
     assert main(["verify", str(tiny_bundle)]) == 0
     out = capsys.readouterr().out
-    assert "sha256 ok" in out and "verify: ok" in out and out.count("runs, output") == 3
+    assert "sha256 ok" in out and "verify: ok" in out and out.count("runs, output") == 7
 
 
 def test_fp32_graph_is_the_final_model(tiny_bundle):
