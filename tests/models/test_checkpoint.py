@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import io
 import os
 import pathlib
@@ -31,6 +32,77 @@ def _one_line(exc_info) -> str:
 
 # ----------------------------------------------------------------------------- upstream checkpoints
 
+# What "equal to upstream's output" can mean across CPUs. The fixtures are upstream's float32 output
+# on the machine that made them; another CPU's float32 kernels (AVX2 vs AVX-512, oneDNN vs native,
+# block sizes, threads) round differently, so bits or a fixed 1e-4 px cannot be the bound (a
+# Skylake-SP was 0.036 px off on values up to 2,500 px). The reference is instead our model run in
+# float64 on the same weights (exact to ~1e-16 next to float32), and every float32 output, upstream's
+# and ours, unfused and fused, must lie within float32 rounding of it, element by element:
+#
+# * the head's logits r carry a float32 error |dr| <= delta = 2**-14 * max|r| of their level (1024 u,
+#   u = 2**-24: 10 of float32's 24 bits). Derivation: a conv output is a dot product of K <= 432
+#   terms (9 x 48 here), rounded in some order; its error grows like sqrt(K) u of sum|w x| (the
+#   probabilistic form of Higham's gamma_K bound), and the < 80 convolutions on a path add these
+#   like a random walk: sqrt(80 * 432) u ~ 190 u, times a few for cancellation (sum|w x| > |r|).
+#   Measured on this AVX2 Zen 2 with several kernels (oneDNN and native, 1 and 2 threads,
+#   channels_last, BatchNorm fused): 13-36 u * max|r|, under 4 % of delta;
+# * the decode is exact algebra on sigma(r): xy = (2 sigma - 0.5 + g) s, wh = 4 sigma^2 a, scores
+#   sigma; a logit error reaches the output times its derivative, |dxy| <= 2 s sigma' delta,
+#   |dwh| <= 8 a sigma sigma' delta, |dscore| <= sigma' delta, with sigma, sigma' at their largest
+#   over [r - delta, r + delta];
+# * the decode's own float32 operations (a sigmoid of a few ulp, squared for w, h): <= 16 u |y|;
+#   and float32 may flush a result below its smallest normal, t = 2**-126, to zero (sigma of a
+#   logit under -87, or the (2 sigma)^2 in wh before it is scaled by a): t, and a t for w, h.
+#
+# Most of these random-weight logits are in the hundreds, so most outputs are saturated (sigma' ~ 0)
+# and are held to a few ulp: that is what makes small bugs visible. Checked by hand against this
+# bound (largest error / bound over the elements, P5 and P6): one anchor 0.1 % off 1e3, 5 % off
+# 5e4; an anchor's w and h swapped 3e5; Detect's x and y channels swapped 8e5; a stride 0.1 % off
+# 1e3; BatchNorm eps 1e-5 for 1e-3 in the first layer 19 (P6) and 171 (P5); BGR input, a C3 missing
+# a bottleneck, SiLU for ReLU or back: sigmoids flip, > 1e30. Legitimate float32 runs here
+# (upstream's files, ours, fused, channels_last, without oneDNN): at most 0.22 of it.
+U32 = 2.0 ** -24
+TINY32 = 2.0 ** -126
+LOGIT_BITS_LOST = 10
+
+
+def _float64_reference(m, x):
+    """Our model on the same weights in float64: the decoded rows (N, 5 + nc) and the raw logits per level."""
+    m64 = copy.deepcopy(m).double()
+    with torch.no_grad():
+        dec, raw = m64(x.double())
+    return dec[0].numpy(), [r[0].numpy() for r in raw]
+
+
+def _float32_bound(m, raw64, y64):
+    """Per-element bound on |float32 decoded - exact decoded| (the derivation above)."""
+    det = m.model[-1]
+    parts = []
+    for i, r in enumerate(raw64):  # (na, ny, nx, 5 + nc)
+        delta = 2.0 ** LOGIT_BITS_LOST * U32 * float(np.abs(r).max())
+        e = np.exp(-np.maximum(np.abs(r) - delta, 0.0))
+        dsig = e / (1 + e) ** 2  # largest sigma' over [r - delta, r + delta]
+        with np.errstate(over="ignore"):
+            sig = 1 / (1 + np.exp(-(r + delta)))  # largest sigma there
+        s = float(det.stride[i])
+        a = (det.anchors[i].double() * s).numpy().reshape(-1, 1, 1, 2)
+        b = np.empty_like(r)
+        b[..., :2] = 2 * s * dsig[..., :2] * delta
+        b[..., 2:4] = 8 * a * sig[..., 2:4] * dsig[..., 2:4] * delta
+        b[..., 4:] = dsig[..., 4:] * delta
+        b[..., 2:4] += a * TINY32
+        parts.append(b.reshape(-1, r.shape[-1]))
+    return np.concatenate(parts) + 16 * U32 * np.abs(y64) + TINY32
+
+
+def _assert_within_float32(y, y64, bound, what):
+    y = np.asarray(y, np.float64).reshape(y64.shape)
+    err = np.abs(y - y64)
+    worst = np.unravel_index(int(np.argmax(err - bound)), err.shape)
+    assert np.all(err <= bound), (f"{what}: row {worst[0]} column {worst[1]} is {float(y[worst])!r}, exact {float(y64[worst])!r}: "
+                                  f"{err[worst]:.3g} off, float32 rounding allows {bound[worst]:.3g}")
+
+
 @pytest.mark.parametrize("tag", UPSTREAM)
 def test_upstream_checkpoint_equals_upstream_output(tag):
     m = models.load_model(FIX / f"{tag}.pt")
@@ -42,18 +114,17 @@ def test_upstream_checkpoint_equals_upstream_output(tag):
     with torch.no_grad():
         y = m(x)[0].numpy()
     assert y.shape == ref.shape
-    assert float(np.abs(y - ref).max()) <= 1e-4
-    # fuse() changes float32 rounding; ours (folded in float64) strays from the unfused output
-    # no further than upstream's own fuse() does on the same weights
+    y64, raw64 = _float64_reference(m, x)
+    bound = _float32_bound(m, raw64, y64)
+    _assert_within_float32(ref, y64, bound, f"upstream's float32 output ({tag}_output.npy)")
+    _assert_within_float32(y, y64, bound, "our float32 output")
+    # fuse() is an identity in exact arithmetic and one more rounding of each weight in float32:
+    # upstream's fused output and ours (folded in float64) stay within the same bound
     ref_fused = np.load(FIX / f"{tag}_output_fused.npy")
     with torch.no_grad():
         yf = m.fuse()(x)[0].numpy()
-
-    def rel(a, b):
-        return float((np.abs(a - b) / np.maximum(1.0, np.abs(b))).max())
-
-    assert rel(yf, ref) <= max(1e-4, 1.25 * rel(ref_fused, ref))
-    assert rel(yf, ref_fused) < 1e-2
+    _assert_within_float32(ref_fused, y64, bound, f"upstream's fused output ({tag}_output_fused.npy)")
+    _assert_within_float32(yf, y64, bound, "our fused output")
 
 
 def test_upstream_metadata_names_act_and_ema_preference():
@@ -98,7 +169,10 @@ def test_fcakyon_package_prefix(tmp_path):
     x = torch.from_numpy(np.load(FIX / "p5_train_input.npy"))
     with torch.no_grad():
         y = m(x)[0].numpy()
-    assert float(np.abs(y - np.load(FIX / "p5_train_output.npy")).max()) <= 1e-4
+    y64, raw64 = _float64_reference(m, x)
+    bound = _float32_bound(m, raw64, y64)  # see the derivation above test_upstream_checkpoint_equals_upstream_output
+    _assert_within_float32(np.load(FIX / "p5_train_output.npy"), y64, bound, "upstream's float32 output")
+    _assert_within_float32(y, y64, bound, "our float32 output")
 
 
 def test_upstream_nc_mismatch_and_cfg_mismatch():
