@@ -1,13 +1,30 @@
 """Make the upstream-equality fixtures in tests/fixtures/upstream/ (run by hand, never in CI).
 
 It needs upstream YOLOv5 v7.0 as packaged on PyPI (``yolov5==7.0.14``), installed in a scratch
-virtual environment OUTSIDE this repository, never in the project's .venv:
+virtual environment OUTSIDE this repository, never in the project's .venv, beside the project's
+pinned torch:
 
     python3 -m venv /work/scratch/y5venv
-    /work/scratch/y5venv/bin/pip install "torch==2.14.1" "torchvision==0.29.1" "yolov5==7.0.14" "setuptools<70"
+    /work/scratch/y5venv/bin/pip install "torch==2.13.0"
+    /work/scratch/y5venv/bin/pip install --no-deps "yolov5==7.0.14"
+    /work/scratch/y5venv/bin/pip install numpy pyyaml "setuptools>=77.0.3,<81" opencv-python-headless \
+        pandas requests pillow matplotlib seaborn tqdm psutil
     /work/scratch/y5venv/bin/python tools/make_upstream_fixtures.py --out tests/fixtures/upstream
 
-(``setuptools<70``: the package imports ``pkg_resources``.) What it writes:
+``--no-deps`` and the list after it: the package's import chain needs only those (``setuptools``
+below 81 for ``pkg_resources``, from 77.0.3 for torch 2.13.0); its other requirements
+(tensorboard, thop, sahi, boto3, roboflow, huggingface-hub, ...) serve training, export and hubs.
+
+Stand-ins (see :func:`_stand_ins`): the package imports ``torchvision`` and ``ultralytics`` at
+module level; PyPI's torchvision does not import beside the CPU build torch 2.13.0 (0.28.0, the
+release for torch 2.13, fails with "operator torchvision::nms does not exist"), and ultralytics
+reads torchvision's package metadata when it is imported. Neither is ever called on this tool's
+path: torchvision serves upstream's NMS, data loading and classification transforms, ultralytics
+its requirement checks. This tool therefore puts empty stand-in modules in their place before
+importing yolov5: the few names the import chain binds (``torchvision.datasets.ImageFolder``,
+``check_requirements``) raise if used, and any other name raises on access, so a fixture can only
+come out of upstream's own code and torch; a call into a stand-in stops the tool with an error.
+What it writes:
 
 * ``shapes.json``: for the 10 configs (yolov5n/s/m/l/x, yolov5n6/s6/m6/l6/x6) at nc=7 and nc=80,
   upstream's state_dict ``key -> shape`` and parameter count;
@@ -37,8 +54,60 @@ CONFIGS = ["yolov5n", "yolov5s", "yolov5m", "yolov5l", "yolov5x",
            "yolov5n6", "yolov5s6", "yolov5m6", "yolov5l6", "yolov5x6"]
 
 
+class _StandInUsed(RuntimeError):
+    pass
+
+
+def _stand_in_module(name: str):
+    import types
+
+    mod = types.ModuleType(name, f"stand-in for {name} (tools/make_upstream_fixtures.py): must never be used")
+
+    def __getattr__(attr):
+        if attr.startswith("__"):
+            raise AttributeError(attr)
+        raise _StandInUsed(f"make_upstream_fixtures: upstream used {name}.{attr}, which is only a stand-in here; "
+                           "the fixtures must come from upstream's model code and torch alone")
+
+    mod.__getattr__ = __getattr__
+    return mod
+
+
+def _stand_ins() -> None:
+    """Put stand-ins for ``torchvision`` and ``ultralytics`` into ``sys.modules`` (see the module docstring).
+
+    Only the names that upstream's import chain binds at import time exist, and each raises when
+    used: ``torchvision.datasets.ImageFolder`` (a base class in utils/dataloaders.py) on
+    instantiation, ``ultralytics.utils.checks.check_requirements`` (imported by utils/general.py)
+    when called. Every other attribute raises on access (``torchvision.ops.nms`` included).
+    """
+    names = ["torchvision", "torchvision.ops", "torchvision.datasets", "torchvision.transforms",
+             "torchvision.transforms.functional", "ultralytics", "ultralytics.utils", "ultralytics.utils.checks"]
+    mods = {n: _stand_in_module(n) for n in names}
+    for n, mod in mods.items():
+        if "." in n:
+            parent, _, leaf = n.rpartition(".")
+            setattr(mods[parent], leaf, mod)
+
+    class ImageFolder:
+        def __init__(self, *args, **kwargs):
+            raise _StandInUsed("make_upstream_fixtures: upstream instantiated torchvision.datasets.ImageFolder (a stand-in here)")
+
+    def check_requirements(*args, **kwargs):
+        raise _StandInUsed(f"make_upstream_fixtures: upstream called ultralytics' check_requirements{args} (a stand-in here)")
+
+    mods["torchvision.datasets"].ImageFolder = ImageFolder
+    mods["ultralytics.utils.checks"].check_requirements = check_requirements
+    for n, mod in mods.items():
+        if n in sys.modules and sys.modules[n] is not mod:
+            sys.exit(f"make_upstream_fixtures: {n} is already imported; run this tool in a fresh interpreter")
+        sys.modules[n] = mod
+
+
 def _upstream():
     import torch  # noqa: F401 - fail early with a clear message
+    if "yolov5" not in sys.modules:
+        _stand_ins()
     try:
         import yolov5  # noqa: F401
         from yolov5.models import common, yolo
@@ -145,10 +214,11 @@ def _checkpoint(out: pathlib.Path, tag: str, base: str, nc: int, width: float, d
     import numpy as np
     import torch
     import yaml
+
+    common, yolo = _upstream()  # first: it puts the stand-ins in place
     from yolov5.models import experimental
     from yolov5.utils.torch_utils import ModelEMA, de_parallel, smart_optimizer
 
-    common, yolo = _upstream()
     cfg = yaml.safe_load(_yaml_path(base).read_text())
     cfg["width_multiple"], cfg["depth_multiple"] = width, depth
     if act:
@@ -156,6 +226,9 @@ def _checkpoint(out: pathlib.Path, tag: str, base: str, nc: int, width: float, d
     if anchors:
         cfg["anchors"] = anchors
     gen = torch.Generator().manual_seed(seed)
+    # the constructor's default initialisation draws from the global RNG, and Detect's biases keep
+    # it (_randomize adds to them): seeded too, so that the same command makes the same files
+    torch.manual_seed(seed)
     model = yolo.DetectionModel(cfg, ch=3, nc=nc)
     if act:  # v7.0 sets the activation on the class (Conv.default_act); put the default back
         common.Conv.default_act = torch.nn.SiLU()
