@@ -51,11 +51,21 @@ class _Model(BaseModel):
 class DetectorSection(_Model):
     target: Literal["cpu", "reference", "tensorrt", "cuda"] = Field("cpu", description="which bundle graph and provider")
     backend: Literal["ort", "tensorrt"] = Field("ort", description="onnxruntime, or a native TensorRT engine")
+    graph: str | None = Field(None, description="pin one graph of the bundle by its key (e.g. cpu_u8s8_rr_640x384); "
+                                                "null: the most accurate rung that holds the rate plan, its fastest graph for this CPU")
     threads: int | None = Field(None, ge=1, description="onnxruntime intra-op threads; null: all cores")
     providers: list[str] | None = Field(None, description="override the execution providers")
     allow_fallback: bool = Field(False, description="accept a CPU fallback when the requested provider is missing")
     iou: float | None = Field(None, gt=0, le=1, description="NMS IoU; null: the bundle's")
     max_det: int | None = Field(None, ge=1, description="detections per frame; null: the bundle's")
+
+
+class ThreadsSection(_Model):
+    """How the daemon's own threads share the cores with the inference threads."""
+
+    intake_nice: int = Field(10, ge=0, le=19, description="added to the nice value of the camera, LiDAR and odometry "
+                             "threads (Linux: per thread), so they yield the cores to inference when both want them")
+    pipeline_nice: int = Field(5, ge=0, le=19, description="added to the nice value of the pipeline thread (f2..f4)")
 
 
 class WindowSection(_Model):
@@ -142,6 +152,7 @@ class DaemonConfig(_Model):
     detector: DetectorSection = Field(default_factory=DetectorSection)
     rate: RateConfig = Field(default_factory=RateConfig)
     window: WindowSection = Field(default_factory=WindowSection)
+    threads: ThreadsSection = Field(default_factory=ThreadsSection)
     sources: list[SourceConfig] = Field(min_length=1)
     thresholds: dict[str, float] = Field(default_factory=dict, description="per-class t_l overrides of the bundle's")
     filters: FiltersSection = Field(default_factory=FiltersSection)

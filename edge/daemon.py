@@ -152,6 +152,34 @@ class ScanBuffer:
         return len(self._scans)
 
 
+def lower_priority(increment: int) -> None:
+    """Add ``increment`` to the calling thread's nice value (Linux: per thread; elsewhere a no-op)."""
+    if increment <= 0:
+        return
+    try:
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), min(19, os.getpriority(os.PRIO_PROCESS, 0) + increment))
+    except (OSError, AttributeError):
+        pass
+
+
+def rung_order(bundle, pinned: str | None = None) -> list[tuple[tuple[int, int], float | None]]:
+    """The rungs to try, most accurate first: ``[(size, val mAP50 of its fp32 graph or None)]``.
+    A pinned graph leaves only its own rung."""
+    if pinned is not None:
+        if pinned not in bundle.info.graphs:
+            raise UserError(f"bundle {bundle.root}: no graph {pinned!r} (it has: {', '.join(bundle.info.graphs)}); "
+                            "fix detector.graph in the config")
+        g = bundle.info.graphs[pinned]
+        return [(bundle.size(g), None if g.accuracy is None else g.accuracy.map50)]
+    out = []
+    for size in bundle.rungs():  # largest first
+        ref = next((g for g in bundle.graphs_at(size).values() if g.target == "reference" and g.accuracy), None)
+        out.append((size, None if ref is None else ref.accuracy.map50))
+    if all(m is not None for _, m in out):
+        out.sort(key=lambda r: -r[1])
+    return out
+
+
 def _pct(values, q) -> float | None:
     return round(float(np.percentile(values, q)), 3) if len(values) else None
 
@@ -266,9 +294,8 @@ class Daemon:
             if bad:
                 raise UserError(f"config: cameras {bad} are not in the rig {rig_path} (it has {', '.join(self.rig.cameras)}); fix cameras")
 
-        # the bundle and detector
-        from edge.artifacts import BY_NAME
-        from edge.detector import Detector
+        # the bundle and the detector of its first rung (plan() may move down the ladder)
+        from edge.bundle import load_bundle
 
         bundle_path = resolve_path(cfg.bundle, self.config_dir)
         if not bundle_path.exists():
@@ -276,20 +303,9 @@ class Daemon:
                 raise UserError(f"the demo bundle {bundle_path} is not there (it is built from the trained demo model: "
                                 "edge-export build ... --out edge/bundles/demo); or run edge run --config with bundle: DIR")
             raise UserError(f"bundle {bundle_path} does not exist; build one with edge-export build, or fix bundle in the config")
-        d = cfg.detector
-        self.detector = Detector(bundle_path, target=d.target, providers=d.providers, threads=d.threads, spinning=False,
-                                 allow_fallback=d.allow_fallback, backend=d.backend, thresholds=cfg.thresholds or None,
-                                 iou=d.iou, max_det=d.max_det)
-        unknown = [n for n in self.detector.names if n not in BY_NAME]
-        if unknown:
-            raise UserError(f"bundle {bundle_path}: classes {unknown} are not in the artifact catalogue (edge.artifacts: "
-                            f"{', '.join(BY_NAME)}); the colour and size filters need catalogue classes")
-        self.cls_map = np.array([BY_NAME[n].index for n in self.detector.names], np.int64)
-        nc_cat = len(BY_NAME)
-        self.thr_cat = np.ones(nc_cat, np.float64)
-        for i, n in enumerate(self.detector.names):
-            self.thr_cat[BY_NAME[n].index] = float(self.detector.thresholds[i])
-
+        self.bundle = load_bundle(bundle_path, verify=True)
+        self.rungs = rung_order(self.bundle, cfg.detector.graph)
+        self._adopt(self.make_detector(self.rungs[0][0]))
         # the sources
         from edge.sources import make_loader
 
@@ -373,6 +389,30 @@ class Daemon:
         log.info("opened: rig %s (%d cameras used: %s), bundle %s, sources %s", rig_path, len(self.cameras),
                  ", ".join(self.cameras), bundle_path, ", ".join(r.name for r in self.runners))
 
+    def make_detector(self, size):
+        """The detector of one rung of the bundle, with the config's settings."""
+        from edge.detector import Detector
+
+        d = self.cfg.detector
+        return Detector(self.bundle.root, target=d.target, providers=d.providers, threads=d.threads, spinning=False,
+                        allow_fallback=d.allow_fallback, backend=d.backend, thresholds=self.cfg.thresholds or None,
+                        iou=d.iou, max_det=d.max_det, graph=d.graph, size=size, verify=False)
+
+    def _adopt(self, det) -> None:
+        """Use ``det``: its classes mapped onto the artifact catalogue, its thresholds t_l."""
+        from edge.artifacts import BY_NAME
+
+        unknown = [n for n in det.names if n not in BY_NAME]
+        if unknown:
+            det.close()
+            raise UserError(f"bundle {self.bundle.root}: classes {unknown} are not in the artifact catalogue (edge.artifacts: "
+                            f"{', '.join(BY_NAME)}); the colour and size filters need catalogue classes")
+        self.detector = det
+        self.cls_map = np.array([BY_NAME[n].index for n in det.names], np.int64)
+        self.thr_cat = np.ones(len(BY_NAME), np.float64)
+        for i, n in enumerate(det.names):
+            self.thr_cat[BY_NAME[n].index] = float(det.thresholds[i])
+
     def _warm_up(self) -> None:
         """Run every hot-path kernel once (numba loads its cache on the first call; that must not
         land in the measured run or stall the camera threads at start)."""
@@ -419,28 +459,81 @@ class Daemon:
         return out
 
     def plan(self, echo=print) -> PlanAnalysis:
-        """Measure the detector for each plan and analyse feasibility (printed with ``echo``)."""
+        """Measure the detector for each plan and analyse feasibility (printed with ``echo``), rung
+        by rung down the bundle's ladder: the most accurate rung whose plan is feasible is kept
+        (docs/daemon.md, "Choosing a rung"). Strict mode refuses when no rung fits; best-effort runs
+        the rung with the least deficit."""
         cfg = self.cfg
         n = len(self.cameras)
         frames = self.sample_frames(n)
         rc = cfg.rate
-        lat = measure_latency(lambda fs: self.detector.detect(fs), frames, sorted({1, n}),
-                              warmup=rc.warmup_runs, runs=rc.measure_runs)
         # the frame conversion the daemon adds per inference (NV12 -> BGR for the synthetic rig)
         conv_ms = self._conversion_ms()
         eff = rc.model_copy(update={"overhead_ms": rc.overhead_ms + conv_ms})
-        self.analysis = analyze(lat, n, eff, self.mode, (self.detector.width, self.detector.height))
         self.rate_cfg = eff
-        echo(f"rate plan ({self.detector.graph.file}, {self.detector.describe()['backend']}, conversion {conv_ms:.2f} ms "
-             f"+ allowance {rc.overhead_ms:.2f} ms per inference):")
-        for line in self.analysis.lines():
-            echo("  " + line)
+        echo(f"rate plan: conversion {conv_ms:.2f} ms + allowance {rc.overhead_ms:.2f} ms per inference; "
+             f"{len(self.rungs)} rung(s) in {self.bundle.root}")
+        tried = []
+        chosen = None
+        for i, (size, _) in enumerate(self.rungs):
+            det = self.detector if i == 0 else self.make_detector(size)
+            opt = self._measure(det, frames, n, eff)
+            tried.append((size, det, opt))
+            acc = det.graph.accuracy
+            echo(f"rung {size[0]}x{size[1]}: graph {det.graph_key} ({det.graph.form or det.graph.precision}"
+                 + (f", val mAP50 {acc.map50:.4f}" if acc else "") + f"); {det.selection.get('reason', '')}")
+            for line in opt.lines():
+                echo("  " + line)
+            if opt.feasible:
+                chosen = tried[-1]
+                break
+        if chosen is None:  # best effort: the rung closest to fitting
+            chosen = max(tried, key=lambda t: t[2].plan.slack_s)
+        for size, det, _ in tried:
+            if det is not chosen[1]:
+                det.close()
+        size, det, self.analysis = chosen
+        self._adopt(det)
+        top = self.rungs[0][1]
+        acc = det.graph.accuracy
+        cost = None if top is None or acc is None else 100.0 * (top - acc.map50)
+        self.ladder = {
+            "rungs": [{"size": f"{s[0]}x{s[1]}", "graph": d.graph_key, "form": d.graph.form or d.graph.precision,
+                       "map50": None if d.graph.accuracy is None else round(d.graph.accuracy.map50, 4),
+                       "feasible": o.feasible, "busy_ms": round(1e3 * o.plan.busy_s, 2), "budget_ms": round(1e3 * o.plan.budget_s, 2)}
+                      for s, d, o in tried],
+            "untried": [f"{s[0]}x{s[1]}" for s, _ in self.rungs[len(tried):]],
+            "chosen": f"{size[0]}x{size[1]}", "graph": det.graph_key, "map50": None if acc is None else round(acc.map50, 4),
+            "map50_cost_points": None if cost is None else round(cost, 2),
+            "pinned": cfg.detector.graph is not None,
+        }
+        what = f"rung {size[0]}x{size[1]} ({det.graph_key}" + (f", val mAP50 {acc.map50:.4f}" if acc else "") + ")"
+        if cost is not None and len(self.rungs) > 1:
+            what += f", {cost:.2f} mAP50 points below the top rung" if cost > 0 else ", the top rung"
+        echo(("chosen: " if self.analysis.feasible else "no rung fits; closest: ") + what)
         if not self.analysis.feasible and self.mode == "strict":
             opts = "; ".join(self.analysis.advice)
-            raise InfeasiblePlan(f"strict mode: the rate plan is infeasible ({self.analysis.chosen}: "
-                            f"{1e3 * self.analysis.plan.busy_s:.1f} ms per period > budget {1e3 * self.analysis.plan.budget_s:.1f} ms); "
-                            f"options: {opts}")
+            raise InfeasiblePlan(f"strict mode: the rate plan is infeasible on every rung of the bundle ({len(tried)} tried; "
+                                 f"closest {size[0]}x{size[1]}, {self.analysis.chosen}: "
+                                 f"{1e3 * self.analysis.plan.busy_s:.1f} ms per period > budget {1e3 * self.analysis.plan.budget_s:.1f} ms); "
+                                 f"options: {opts}")
         return self.analysis
+
+    SCREEN_RUNS = 5
+
+    def _measure(self, det, frames, n: int, cfg) -> PlanAnalysis:
+        """The rung's plan analysis. A screen of a few runs first: a rung whose *median* latency
+        already needs 25 % more than the budget cannot fit, and is not measured further."""
+        rc = self.cfg.rate
+        sizes = sorted({1, n})
+        detect = lambda fs: det.detect(fs)  # noqa: E731
+        quick = analyze(measure_latency(detect, frames, sizes, warmup=rc.warmup_runs, runs=min(self.SCREEN_RUNS, rc.measure_runs)),
+                        n, cfg, self.mode, (det.width, det.height))
+        need = min(o.busy_s - o.runs_per_period * (o.latency.bound - o.latency.median) for o in quick.options.values())
+        if rc.measure_runs <= self.SCREEN_RUNS or need > 1.25 * quick.plan.budget_s:
+            return quick
+        return analyze(measure_latency(detect, frames, sizes, warmup=0, runs=rc.measure_runs), n, cfg, self.mode,
+                       (det.width, det.height))
 
     def _conversion_ms(self) -> float:
         fmts = set()
@@ -474,6 +567,7 @@ class Daemon:
         info = stream.info
         cpu = self.cpu
         cpu.register(f"source:{info.name}")
+        lower_priority(self.cfg.threads.intake_nice)
         mode = self.cfg.window.sharpness
         backoff = 0.5
         st = self.stream_stats[info.name]
@@ -593,10 +687,7 @@ class Daemon:
 
         self.cpu.register("pipeline")
         # the pipeline yields the CPU to the inference thread when both want it (Linux: nice is per thread)
-        try:
-            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), min(19, os.getpriority(os.PRIO_PROCESS, 0) + 5))
-        except (OSError, AttributeError):
-            pass
+        lower_priority(self.cfg.threads.pipeline_nice)
         try:
             ob = Outbox(self.outbox_path, jsonl_path="auto" if self.cfg.outbox.jsonl else None)
         except Exception as exc:  # the outbox is where reports become real: without it, stop
@@ -1147,6 +1238,7 @@ class Daemon:
             "plan": self.analysis.to_dict(),
             "scheduler": {k: v for k, v in sched.items() if k != "cameras"},
             "detector": self.detector.describe(),
+            "ladder": getattr(self, "ladder", None),
             "sources": src,
             "streams": streams,
             "errors": dict(self.errors),

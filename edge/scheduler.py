@@ -9,14 +9,17 @@ are absolute, so a late slot never shifts the following ones (no drift), and a c
 ``T`` plus the variation of the detector's latency.
 
 The guarantee, and what it rests on (:func:`analyze`): at start the detector's latency is
-measured for each plan; the plan is feasible when::
+measured for each plan (``measure_runs``, default 30 runs after a warm-up); the plan is feasible
+when::
 
-    runs per period x (worst measured latency + overhead)  <=  T x (1 - margin)
+    runs per period x (p95 of the measured latency + overhead)  <=  T x (1 - margin)
 
-(round robin: N runs of batch 1; batch: one run of N frames). Then every camera's gap between
-two consecutive detections stays below ``1/rate + jitter tolerance`` (default tolerance: 10 %
-of the period, 20 ms at 5 Hz) while the latency stays below the worst measured one plus the
-margin. In ``strict`` mode an infeasible plan is refused with the options that would make it
+(round robin: N runs of batch 1; batch: one run of N frames). The 95th percentile of 30 runs, not
+their maximum: one outlier among them (a page fault, another process taking a core for a moment)
+must not flip a plan from feasible to refused, and the margin (10 % of the period) plus the jitter
+tolerance absorb the rare run above it. Then every camera's gap between two consecutive
+detections stays below ``1/rate + jitter tolerance`` (default tolerance: 10 % of the period,
+20 ms at 5 Hz) while the latency stays near the measured p95. In ``strict`` mode an infeasible plan is refused with the options that would make it
 fit; in ``best-effort`` mode the table is stretched to what the detector can do, every camera
 gets an equal share and the analysis says ``guarantee: false``.
 
@@ -57,6 +60,8 @@ from typing import Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from edge.logutil import Throttle
+
 log = logging.getLogger(__name__)
 
 __all__ = [
@@ -74,6 +79,7 @@ __all__ = [
 ]
 
 PLANS = ("round_robin", "batch")
+BOUND_PERCENTILE = 95.0
 
 
 # ----------------------------------------------------------------------------------------------
@@ -102,7 +108,7 @@ class RateConfig(BaseModel):
     plan: Literal["auto", "round_robin", "batch"] = Field("auto", description="auto: the measured better plan")
     overhead_ms: float = Field(1.0, ge=0, description="per inference, beyond the measured detector latency (frame conversion, hand-off)")
     warmup_runs: int = Field(2, ge=0, description="detector runs discarded before measuring")
-    measure_runs: int = Field(8, ge=1, description="detector runs measured per plan")
+    measure_runs: int = Field(30, ge=1, description="detector runs measured per plan (feasibility uses their 95th percentile)")
     stall_after_s: float = Field(0.3, gt=0, description="a camera with no frame for this long leaves the cycle")
     extra: ExtraConfig = Field(default_factory=ExtraConfig)
 
@@ -142,12 +148,18 @@ class LatencyStats:
     def worst(self) -> float:
         return float(max(self.samples)) if self.samples else math.nan
 
+    @property
+    def bound(self) -> float:
+        """What feasibility is judged on: the 95th percentile (linear interpolation) of the runs."""
+        return float(np.percentile(self.samples, BOUND_PERCENTILE)) if self.samples else math.nan
+
     def to_dict(self) -> dict:
         return {
             "frames": self.frames,
             "runs": len(self.samples),
             "median_ms": round(1e3 * self.median, 3),
             "p90_ms": round(1e3 * self.p90, 3),
+            "p95_ms": round(1e3 * self.bound, 3),
             "worst_ms": round(1e3 * self.worst, 3),
         }
 
@@ -174,14 +186,14 @@ def measure_latency(detect: Callable[[list], Any], frames: Sequence, sizes: Sequ
 
 @dataclass
 class PlanOption:
-    """One plan's feasibility: ``runs x (worst + overhead) <= budget``."""
+    """One plan's feasibility: ``runs x (p95 latency + overhead) <= budget``."""
 
     name: str
     runs_per_period: int
     frames_per_run: int
     latency: LatencyStats
     overhead_s: float
-    busy_s: float  # runs x (worst + overhead)
+    busy_s: float  # runs x (p95 + overhead)
     budget_s: float  # T x (1 - margin)
     feasible: bool
 
@@ -192,8 +204,9 @@ class PlanOption:
     def line(self) -> str:
         lat = self.latency
         return (
-            f"{self.name:11s}: {self.runs_per_period} run(s) x (worst {1e3 * lat.worst:.1f} ms "
-            f"[median {1e3 * lat.median:.1f}, batch of {self.frames_per_run}] + overhead {1e3 * self.overhead_s:.1f} ms)"
+            f"{self.name:11s}: {self.runs_per_period} run(s) x (p95 {1e3 * lat.bound:.1f} ms "
+            f"[median {1e3 * lat.median:.1f}, worst {1e3 * lat.worst:.1f} of {len(lat.samples)}, batch of {self.frames_per_run}]"
+            f" + overhead {1e3 * self.overhead_s:.1f} ms)"
             f" = {1e3 * self.busy_s:.1f} ms per period; budget {1e3 * self.budget_s:.1f} ms -> "
             + ("feasible" if self.feasible else "INFEASIBLE")
             + f" (slack {1e3 * self.slack_s:+.1f} ms)"
@@ -244,7 +257,7 @@ class PlanAnalysis:
         if self.feasible:
             return nominal
         # best effort: the detector's pace, with the margin, equal shares
-        return max(nominal, (opt.latency.worst + opt.overhead_s) / max(1.0 - self.margin, 0.1))
+        return max(nominal, (opt.latency.bound + opt.overhead_s) / max(1.0 - self.margin, 0.1))
 
     @property
     def effective_rate_hz(self) -> float:
@@ -295,7 +308,7 @@ class PlanAnalysis:
 
 def _advice(n: int, cfg: RateConfig, opt: PlanOption, input_wh: tuple[int, int] | None) -> list[str]:
     budget = opt.budget_s
-    per = opt.latency.worst + opt.overhead_s
+    per = opt.latency.bound + opt.overhead_s
     out = []
     if opt.runs_per_period == n:  # round robin: each camera costs one run
         need = budget / n - opt.overhead_s
@@ -306,10 +319,10 @@ def _advice(n: int, cfg: RateConfig, opt: PlanOption, input_wh: tuple[int, int] 
             )
         else:
             out.append(
-                f"smaller model: a detector with worst-case latency <= {1e3 * need:.1f} ms (now {1e3 * opt.latency.worst:.1f} ms), "
-                "e.g. a pruned or smaller INT8 bundle (edge-export build)"
+                f"smaller model: a detector with p95 latency <= {1e3 * need:.1f} ms (now {1e3 * opt.latency.bound:.1f} ms), "
+                "e.g. a pruned or smaller INT8 bundle (edge-export build), or a bundle with a ladder (edge-export build --ladder)"
             )
-        frac = max(need, 0) / opt.latency.worst if opt.latency.worst > 0 else 0
+        frac = max(need, 0) / opt.latency.bound if opt.latency.bound > 0 else 0
         if input_wh and frac > 0:
             w, h = input_wh
             s = math.sqrt(frac)
@@ -320,7 +333,7 @@ def _advice(n: int, cfg: RateConfig, opt: PlanOption, input_wh: tuple[int, int] 
         fit = int(budget // per) if per > 0 else 0
         out.append(f"fewer cameras: at most {fit} fit at {cfg.hz:g} Hz")
     else:
-        out.append(f"smaller model: a batch of {n} within {1e3 * (budget - opt.overhead_s):.1f} ms (now {1e3 * opt.latency.worst:.1f} ms)")
+        out.append(f"smaller model: a batch of {n} within {1e3 * (budget - opt.overhead_s):.1f} ms (now {1e3 * opt.latency.bound:.1f} ms)")
         out.append("fewer cameras or a smaller input (latency scales about with pixels and batch)")
     max_rate = (1.0 - cfg.margin) / (opt.runs_per_period * per * (1.0 + cfg.headroom)) if per > 0 else math.inf
     out.append(f"lower rate: at most {math.floor(max_rate * 100) / 100:.2f} Hz per camera with {n} cameras")
@@ -346,11 +359,11 @@ def analyze(latency: Mapping[int, LatencyStats], n_cameras: int, cfg: RateConfig
     options: dict[str, PlanOption] = {}
     if 1 in latency:
         lat = latency[1]
-        busy = n_cameras * (lat.worst + overhead)
+        busy = n_cameras * (lat.bound + overhead)
         options["round_robin"] = PlanOption("round_robin", n_cameras, 1, lat, overhead, busy, budget, busy <= budget)
     if n_cameras > 1 and n_cameras in latency:
         lat = latency[n_cameras]
-        busy = lat.worst + n_cameras * overhead
+        busy = lat.bound + n_cameras * overhead
         options["batch"] = PlanOption("batch", 1, n_cameras, lat, n_cameras * overhead, busy, budget, busy <= budget)
     if not options:
         raise ValueError(f"no latency measured for batch 1 or batch {n_cameras}")
@@ -413,7 +426,6 @@ class CameraMonitor:
         self._seg_first = math.nan
         self._last = math.nan
         self._recent: deque[float] = deque(maxlen=recent)  # completion times
-        self._gaps: deque[float] = deque(maxlen=recent)
         self._recovered_at = math.nan
 
     def completed(self, t: float, extra: bool = False) -> None:
@@ -427,7 +439,6 @@ class CameraMonitor:
                 self._recovered_at = math.nan
         else:
             gap = t - self._last
-            self._gaps.append(gap)
             self.max_gap_s = max(self.max_gap_s, gap)
             if gap > self.limit_s:
                 self.misses += 1
@@ -453,9 +464,6 @@ class CameraMonitor:
         if len(ts) < 2:
             return math.nan
         return (len(ts) - 1) / (ts[-1] - ts[0]) if ts[-1] > ts[0] else math.nan
-
-    def recent_max_gap_s(self) -> float:
-        return max(self._gaps) if self._gaps else math.nan
 
     def to_dict(self) -> dict:
         def r(v, k=4):
@@ -532,7 +540,7 @@ class Scheduler:
                       "busy_s": 0.0}
         self._t0: float | None = None
         self._next_slot = 0  # index of the next regular slot
-        self._lock = threading.Lock()
+        self.throttle = Throttle(log, 30.0, self.clock.now)  # repeated warnings under overload
 
     # -- control -------------------------------------------------------------------------------
     def mark_interest(self, camera: str, now: float | None = None) -> None:
@@ -583,7 +591,7 @@ class Scheduler:
             # more than a period behind: re-anchor instead of bursting to catch up
             if now - release > self.analysis.sched_period_s:
                 self.stats["resets"] += 1
-                log.warning("scheduler: %.0f ms behind the table, re-anchored it at now", 1e3 * (now - release))
+                self.throttle.warn("behind_table", "scheduler: %.0f ms behind the table, re-anchored it at now", 1e3 * (now - release))
                 self._t0 = now - self._next_slot * self.slot_s
             return self._regular(now)
         # idle until the next release: pending cameras first, then extras, else wait
@@ -715,6 +723,7 @@ class Scheduler:
             "guarantee": self.analysis.guarantee,
             "guarantee_held": bool(self.analysis.guarantee and misses == 0),
             "deadline_misses": misses,
+            "warnings": self.throttle.summary(),
             "cameras": per,
             **{k: (round(v, 4) if isinstance(v, float) else v) for k, v in self.stats.items()},
         }

@@ -42,8 +42,8 @@ def run(args) -> int:
     from calib.errors import UserError
     from edge.commands.run import load
     from edge.config import resolve_path
-    from edge.daemon import Daemon
-    from edge.detector import Detector
+    from edge.bundle import load_bundle
+    from edge.daemon import Daemon, InfeasiblePlan, rung_order
 
     cfg, cdir, cpath = load(args)
     rig = load_rig(resolve_path(cfg.rig, cdir))
@@ -60,22 +60,22 @@ def run(args) -> int:
     bundle = resolve_path(cfg.bundle, cdir)
     if not bundle.exists():
         raise UserError(f"bundle {bundle} does not exist; build one with edge-export build, or fix bundle in the config")
-    d = cfg.detector
-    det = Detector(bundle, target=d.target, providers=d.providers, threads=d.threads, spinning=False,
-                   allow_fallback=d.allow_fallback, backend=d.backend, thresholds=cfg.thresholds or None)
     dm = Daemon(cfg, cdir, cdir, mode=args.mode)
-    dm.rig, dm.detector, dm.cameras, dm.runners = rig, det, names, []
+    dm.rig, dm.cameras, dm.runners = rig, names, []
+    dm.bundle = load_bundle(bundle, verify=True)
+    dm.rungs = rung_order(dm.bundle, cfg.detector.graph)
+    dm._adopt(dm.make_detector(dm.rungs[0][0]))
     formats = {getattr(s, "format", "bgr") for s in cfg.sources}
     dm._conversion_ms = (lambda: Daemon._nv12_conversion_ms(rig.cameras[names[0]].model)) if "nv12" in formats else (lambda: 0.0)
     lines: list[str] = []
     try:
         analysis = dm.plan(echo=lines.append)
-    except UserError:
+    except InfeasiblePlan:
         analysis = dm.analysis
     finally:
-        det.close()
+        dm.detector.close()
     if args.json:
-        print(json.dumps(analysis.to_dict(), indent=1))
+        print(json.dumps({**analysis.to_dict(), "ladder": dm.ladder, "detector": dm.detector.describe()}, indent=1))
     else:
         print("\n".join(lines))
     return 0 if analysis.feasible else 1

@@ -16,6 +16,8 @@ detector:
   allow_fallback: false         # accept CPU when the requested provider is missing
   iou: null                     # NMS IoU; null: the bundle's
   max_det: null                 # detections per frame; null: the bundle's
+  graph: null                   # pin one graph by its bundle key (e.g. cpu_u8s8_rr_640x384); null: the most
+                                # accurate rung whose rate plan holds, its fastest graph right for this CPU
 
 rate:
   hz: 5.0                       # guaranteed inferences per second per camera
@@ -25,12 +27,16 @@ rate:
   plan: auto                    # auto | round_robin (batch 1 in turn) | batch (one batch of N)
   overhead_ms: 1.0              # per inference beyond the measured latency (hand-off)
   warmup_runs: 2                # detector runs discarded before measuring
-  measure_runs: 8               # detector runs measured per plan
+  measure_runs: 30              # detector runs measured per plan; feasibility uses their 95th percentile
   stall_after_s: 0.3            # a camera with no frame for this long leaves the cycle
   extra:
     enabled: true               # spare capacity to cameras that see something
     hold_s: 1.0                 # a camera stays interesting this long after a detection
     min_interval_s: 0.0         # no extra inference sooner than this after the camera's last
+
+threads:
+  intake_nice: 10               # camera/LiDAR/odometry threads yield the cores to inference (Linux nice, per thread)
+  pipeline_nice: 5              # the pipeline thread (f2..f4) likewise
 
 window:
   capacity: 8                   # frames kept per camera between two inferences

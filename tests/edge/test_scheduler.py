@@ -130,7 +130,8 @@ def test_analysis_numbers_round_robin_feasible():
     a = analyze({1: LatencyStats(1, [0.028, 0.030, 0.031]), 5: LatencyStats(5, [0.160])}, 5, cfg)
     T = 1 / (5 * 1.02)
     rr = a.options["round_robin"]
-    assert rr.busy_s == pytest.approx(5 * (0.031 + 0.001))
+    # p95 of (28, 30, 31) ms by linear interpolation: rank 0.95 x 2 = 1.9 -> 30 + 0.9 x 1 = 30.9 ms
+    assert rr.busy_s == pytest.approx(5 * (0.0309 + 0.001))
     assert rr.budget_s == pytest.approx(T * 0.9)
     assert rr.feasible and a.feasible and a.guarantee
     assert a.chosen == "round_robin"  # 160 ms + 5 ms overhead leaves less slack than 5 x 32 ms
@@ -320,14 +321,15 @@ def test_infeasible_best_effort_runs_equal_shares_and_says_guarantee_false():
 
 
 def test_batch_plan_runs_one_batch_per_period():
-    lat = lambda n, i: 0.020 * n if n == 1 else 0.100  # noqa: E731  batch of 5 is cheaper than 5 x 30
+    # a batch of 5 (100 ms) is cheaper than 5 runs of 34 ms: one batch per period
     clock, cams, det, sched, results = build(lambda n, i: 0.034 if n == 1 else 0.100,
                                              rate_lat={1: LatencyStats(1, [0.034]), 5: LatencyStats(5, [0.100])})
     assert sched.plan == "batch"
     run_for(sched, clock, 10.0)
     assert all(len(c) == 5 for _, c in det.calls)
+    s = sched.summary()
+    assert s["runs"] == s["slots"] == len(det.calls) and s["runs"] == pytest.approx(10.0 * 5 * 1.02, abs=1.5)
     check_bar(results, CAMS, 0.0, 1e9)
-    assert lat(1, 0) == 0.02
 
 
 def test_late_frame_is_served_pending_in_the_same_period():
@@ -388,3 +390,45 @@ def test_advice_when_the_overhead_alone_does_not_fit():
     adv = " ".join(a.advice)
     assert not a.feasible and "cannot help alone" in adv and "smaller input" not in adv
     assert "at most 2 fit" in adv  # 176.5 // 65
+
+
+# ---------------------------------------------------------------------------- stable decisions, quiet logs
+
+
+def test_one_outlier_does_not_flip_a_feasible_plan():
+    """Feasibility is judged on the 95th percentile of the runs: a single slow run among 30 (a page
+    fault, another process on the core) leaves the decision where the other 29 put it."""
+    from edge.scheduler import LatencyStats, RateConfig, analyze
+
+    cfg = RateConfig(hz=5.0)
+    steady = [0.030 + 0.0001 * (i % 7) for i in range(30)]
+    spiky = steady[:-1] + [0.120]  # one run 4x slower
+    for samples in (steady, spiky):
+        a = analyze({1: LatencyStats(1, samples)}, 5, cfg, "strict")
+        assert a.feasible and a.chosen == "round_robin", a.lines()
+    assert LatencyStats(1, spiky).worst == 0.120 and LatencyStats(1, spiky).bound < 0.032
+    # but a latency that is slow in more than one run in twenty is judged slow
+    slow = steady[:27] + [0.050] * 3
+    assert not analyze({1: LatencyStats(1, slow)}, 5, cfg, "strict").feasible
+    d = LatencyStats(1, spiky).to_dict()
+    assert d["runs"] == 30 and d["p95_ms"] < d["worst_ms"] == 120.0
+
+
+def test_repeated_warnings_are_rate_limited_and_counted(caplog):
+    import logging
+
+    from edge.logutil import Throttle
+
+    t = [0.0]
+    th = Throttle(logging.getLogger("edge.test"), 30.0, clock=lambda: t[0])
+    with caplog.at_level(logging.WARNING, logger="edge.test"):
+        logged = []
+        for i in range(100):  # every 2 s for 200 s
+            t[0] = 2.0 * i
+            logged.append(th.warn("behind", "behind by %d ms", i))
+    assert th.counts == {"behind": 100}
+    assert sum(logged) == 7 and logged[0] and logged[15] and not logged[1]  # at 0, 30, 60, ... 180 s
+    lines = [r.getMessage() for r in caplog.records]
+    assert len(lines) == 7 and "at most every 30 s" in lines[0] and "14 more since the last report, 16 in all" in lines[1]
+    with pytest.raises(ValueError):
+        Throttle(logging.getLogger("x"), -1)
