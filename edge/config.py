@@ -78,8 +78,10 @@ class RangeSection(_Model):
     enabled: bool = True
     estimator: Literal["mean", "median", "percentile", "mode", "cluster"] = "cluster"
     max_scan_age_s: float = Field(0.15, gt=0, description="use the scan nearest the frame's stamp if within this")
-    scan_wait_s: float = Field(0.25, ge=0, le=2, description="wait this long for a scan that may still arrive "
-                               "(the LiDAR driver publishes a sweep after it ends); 0: never wait")
+    scan_wait_s: float = Field(2.0, ge=0, le=10, description="the longest a detection waits for a scan that may still "
+                               "arrive (a sweep is published after it ends); 0: never wait")
+    lidar_stall_s: float = Field(1.0, gt=0, le=10, description="a LiDAR stream silent this long is a dropout: "
+                                 "detections stop waiting for its scans (bearing only) until it delivers again")
     min_points: int = Field(3, ge=1, description="a box with fewer in-box points used has no range (bearing only)")
     percentile: float = Field(20.0, ge=0, le=100)
     bin_m: float = Field(0.2, gt=0, description="histogram bin of the mode/cluster estimators (docs/hotpath.md: measured best)")

@@ -107,20 +107,41 @@ class InfeasiblePlan(UserError):
 class ScanBuffer:
     """The last ``n`` LiDAR scans; ``nearest(stamp, max_age)`` is the one closest in time.
 
-    ``nearest(..., wait_s=...)`` waits (bounded) when no scan is near enough yet but one still may
-    come: a sweep is published after it ends, so a frame can reach the pipeline before the scan of
-    its own moment does (at start-up, or behind a late driver). It never waits when a near-enough
-    scan is there, nor once a scan newer than ``stamp + max_age`` has arrived.
+    ``nearest(..., wait_s=...)`` waits when no scan is near enough yet but one still may come: a
+    sweep is published after it ends, so a frame can reach the pipeline before the scan of its own
+    moment does (at start-up, behind a late driver, on a slow machine). Whether one may still come
+    is decided by what the LiDAR stream did, not by a fixed delay: no more waiting once a scan
+    newer than ``stamp + max_age`` has arrived (none can match any more), once the stream ended,
+    or once it went silent for ``stall_s`` (a LiDAR dropout: since its last scan, or since it
+    started when none came yet). ``wait_s`` is only the cap that keeps a wedged driver from holding
+    the pipeline. Without a LiDAR stream (``started()`` never called) it waits for nothing.
     """
 
-    def __init__(self, n: int = 8):
+    def __init__(self, n: int = 8, stall_s: float = 1.0, clock=time.monotonic):
         self._scans: deque[Scan] = deque(maxlen=n)
         self._cond = threading.Condition()
         self._closed = False
+        self.stall_s = float(stall_s)
+        self._clock = clock
+        self._live_since: float | None = None  # the stream started (or its last scan came) at this time
+        self._ended = False
+
+    def started(self) -> None:
+        """The LiDAR stream is running (its thread started)."""
+        with self._cond:
+            self._live_since = self._clock()
+            self._ended = False
+
+    def ended(self) -> None:
+        """The LiDAR stream ended: no scan will come."""
+        with self._cond:
+            self._ended = True
+            self._cond.notify_all()
 
     def add(self, scan: Scan) -> None:
         with self._cond:
             self._scans.append(scan)
+            self._live_since = self._clock()
             self._cond.notify_all()
 
     def close(self) -> None:
@@ -137,16 +158,25 @@ class ScanBuffer:
                 best = s
         return best
 
+    def may_still_come(self, stamp: float, max_age_s: float) -> bool:
+        """Whether a scan within ``max_age_s`` of ``stamp`` can still arrive (see the class doc)."""
+        with self._cond:
+            return self._may_come(stamp, max_age_s, self._clock())
+
+    def _may_come(self, stamp: float, max_age_s: float, now: float) -> bool:
+        newest = max((s.stamp for s in self._scans), default=-math.inf)
+        live = self._live_since is not None and not self._ended and now - self._live_since < self.stall_s
+        return not self._closed and live and newest <= stamp + max_age_s
+
     def nearest(self, stamp: float, max_age_s: float, wait_s: float = 0.0) -> Scan | None:
         deadline = time.monotonic() + wait_s
         with self._cond:
             while True:
                 best = self._nearest(stamp, max_age_s)
-                newest = max((s.stamp for s in self._scans), default=-math.inf)
                 left = deadline - time.monotonic()
-                if best is not None or self._closed or left <= 0 or newest > stamp + max_age_s:
+                if best is not None or left <= 0 or not self._may_come(stamp, max_age_s, self._clock()):
                     return best
-                self._cond.wait(left)
+                self._cond.wait(min(left, max(self.stall_s / 4, 0.01)))  # re-check the stall now and then
 
     def __len__(self) -> int:
         return len(self._scans)
@@ -348,7 +378,7 @@ class Daemon:
         w = cfg.window
         self.windows = {c: FrameWindow(w.capacity, w.max_age_s) for c in self.cameras}
         self.poses = PoseHistory(cfg.poses.capacity, cfg.poses.max_gap_s, cfg.poses.max_extrapolation_s)
-        self.scans = ScanBuffer(cfg.filters.range.scans_kept)
+        self.scans = ScanBuffer(cfg.filters.range.scans_kept, stall_s=cfg.filters.range.lidar_stall_s)
         fr = cfg.filters.range
         self.finders = {}
         if fr.enabled and self.rig.lidar is not None:
@@ -568,6 +598,8 @@ class Daemon:
         cpu = self.cpu
         cpu.register(f"source:{info.name}")
         lower_priority(self.cfg.threads.intake_nice)
+        if info.kind == "lidar":
+            self.scans.started()
         mode = self.cfg.window.sharpness
         backoff = 0.5
         st = self.stream_stats[info.name]
@@ -632,6 +664,8 @@ class Daemon:
                     st["restarts"] += 1
                     log.info("stream %s restarted", info.name)
         finally:
+            if info.kind == "lidar":
+                self.scans.ended()
             cpu.finish()
 
     def _detect(self, cams: list[str], wframes: list) -> list:

@@ -105,7 +105,8 @@ filters:
     enabled: true
     estimator: cluster          # mean (the paper) | median | percentile | mode | cluster
     max_scan_age_s: 0.15        # the scan nearest the frame's stamp, if within this (motion-compensated)
-    scan_wait_s: 0.25           # wait this long for a scan still to come (a sweep is published after it ends)
+    scan_wait_s: 2.0            # the longest a detection waits for a scan still to come (a sweep is published after it ends)
+    lidar_stall_s: 1.0          # a LiDAR silent this long is a dropout: detections stop waiting for its scans
     min_points: 3               # fewer in-box points used: no range (bearing only)
     percentile: 20.0
     bin_m: 0.2

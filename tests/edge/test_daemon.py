@@ -76,23 +76,47 @@ def test_scan_buffer_nearest():
     assert b.nearest(0.9, 0.1) is None
 
 
+def test_scan_buffer_knows_whether_a_scan_may_still_come():
+    """Decided by what the LiDAR stream did (arrival order, an injected clock), not by how fast a
+    thread ran: a machine of any speed gets the same answers."""
+    t = [0.0]
+    b = ScanBuffer(4, stall_s=1.0, clock=lambda: t[0])
+    assert not b.may_still_come(1.0, 0.05)  # no LiDAR stream: nothing to wait for
+    b.started()
+    t[0] = 0.9
+    assert b.may_still_come(1.0, 0.05)  # started, silent for 0.9 s: its first sweep may still come
+    t[0] = 1.01
+    assert not b.may_still_come(1.0, 0.05)  # silent for the stall time: a dropout
+    b.add(Scan(0.9, 0, np.zeros((1, 3), np.float32)))
+    assert b.may_still_come(1.0, 0.05)  # delivering again; the sweep of 1.0 is not there yet
+    assert b.nearest(1.0, 0.05, wait_s=0.0) is None  # wait_s 0: never waits
+    b.add(Scan(1.2, 1, np.zeros((1, 3), np.float32)))
+    assert not b.may_still_come(1.0, 0.05)  # a newer sweep came: none can match 1.0 any more
+    assert b.may_still_come(1.3, 0.05)
+    b.ended()
+    assert not b.may_still_come(1.3, 0.05)
+    b.started()
+    b.close()
+    assert not b.may_still_come(1.3, 0.05)
+
+
 def test_scan_buffer_waits_for_a_scan_still_to_come():
-    b = ScanBuffer(4)
+    b = ScanBuffer(4, stall_s=60.0)
+    b.started()
     b.add(Scan(0.9, 0, np.zeros((1, 3), np.float32)))
     late = threading.Timer(0.05, lambda: b.add(Scan(1.0, 1, np.zeros((1, 3), np.float32))))
-    t0 = time.monotonic()
     late.start()
-    got = b.nearest(1.0, 0.05, wait_s=2.0)  # the frame came before its scan: wait for it
-    assert got is not None and got.stamp == 1.0 and time.monotonic() - t0 < 1.5
-    # a scan newer than stamp + max_age already came: nothing can match any more, no wait
-    t0 = time.monotonic()
-    assert b.nearest(0.5, 0.05, wait_s=2.0) is None and time.monotonic() - t0 < 0.5
-    # bounded wait when nothing comes, and close() wakes waiters at once
-    t0 = time.monotonic()
-    assert b.nearest(2.0, 0.05, wait_s=0.1) is None and 0.09 <= time.monotonic() - t0 < 1.0
-    threading.Timer(0.05, b.close).start()
-    t0 = time.monotonic()
-    assert b.nearest(3.0, 0.05, wait_s=5.0) is None and time.monotonic() - t0 < 2.0
+    got = b.nearest(1.0, 0.05, wait_s=30.0)  # the frame came before its scan: wait for it
+    assert got is not None and got.stamp == 1.0
+    # a scan newer than stamp + max_age already came: nothing can match any more
+    assert b.nearest(0.5, 0.05, wait_s=30.0) is None
+    # close() wakes a waiter for good
+    out = []
+    waiter = threading.Thread(target=lambda: out.append(b.nearest(3.0, 0.05, wait_s=60.0)))
+    waiter.start()
+    b.close()
+    waiter.join(timeout=30.0)
+    assert not waiter.is_alive() and out == [None]
 
 
 def test_json_log_lines():
