@@ -1,9 +1,16 @@
-"""``edge-export lint``: check an ONNX graph against what TensorRT's ONNX parser accepts.
+"""``edge-export lint``: check an ONNX graph against what its target computes.
 
-The rules are those of TensorRT's explicit-quantization (Q/DQ) path and its operator support matrix
-(:mod:`export.trt_ops`). Each violation names the node (or tensor) and the reason; the command exits
-1 if there is any. ``--trt-version 8.5`` (JetPack 5, Xavier; the default) is the strict set,
-``--trt-version 10`` (JetPack 6, Orin) the looser one.
+``--target tensorrt`` (default): the rules of TensorRT's explicit-quantization (Q/DQ) path and its
+operator support matrix (:mod:`export.trt_ops`). Each violation names the node (or tensor) and the
+reason; the command exits 1 if there is any. ``--trt-version 8.5`` (JetPack 5, Xavier; the
+default) is the strict set, ``--trt-version 10`` (JetPack 6, Orin) the looser one.
+
+``--target cpu``: whether onnxruntime's CPU kernels compute the INT8 graph exactly on the named
+instruction sets (``--isa``, default: this CPU's; :mod:`edge.isa`). On x86 without VNNI a
+convolution with uint8 (or int8, which onnxruntime shifts to uint8) activations and int8 weights
+runs on VPMADDUBSW, which adds two u8 x s8 products into a saturating int16: an output channel
+whose two largest |weights| sum above 128 can saturate (255 x 129 > 32,767). Each such
+convolution is reported with how many channels can; exit 1 if any can on a named instruction set.
 
 Library use::
 
@@ -344,9 +351,59 @@ def _lint_qdq(g: _Graph, rules: dict, weights: str, add) -> None:
 
 
 # --------------------------------------------------------------------------------------------------
+INT16_PAIR_LIMIT = 32767 // 255  # |w1| + |w2| above this can saturate a VPMADDUBSW pair (128)
+
+
+def lint_cpu(model, isa) -> list[Violation]:
+    """The convolutions of a QDQ graph that can saturate on a CPU with ``isa`` (see the module doc)."""
+    from onnx import TensorProto
+
+    from edge.isa import INT16_PAIRS, int8_kernel
+
+    if int8_kernel(isa) != INT16_PAIRS:
+        return []  # int32 accumulation: nothing saturates
+    g = _Graph(model)
+    out = []
+    for node in model.graph.node:
+        if node.op_type != "Conv" or len(node.input) < 2:
+            continue
+        x_dq, w_dq = g.producer.get(node.input[0]), g.producer.get(node.input[1])
+        if x_dq is None or w_dq is None or x_dq.op_type != "DequantizeLinear" or w_dq.op_type != "DequantizeLinear":
+            continue  # a float convolution
+        w = g.const.get(w_dq.input[0])
+        if w is None:
+            q = g.producer.get(w_dq.input[0])  # weight as float initializer + Q (the TensorRT form)
+            if q is None or q.op_type != "QuantizeLinear" or q.input[0] not in g.const:
+                continue
+            scale = g.const.get(q.input[1])
+            if scale is None:
+                continue
+            wf = g.const[q.input[0]].astype(np.float64)
+            sc = np.asarray(scale, np.float64).reshape((-1,) + (1,) * (wf.ndim - 1)) if np.ndim(scale) else float(scale)
+            w = np.clip(np.rint(wf / sc), -128, 127).astype(np.int64)
+            wtype = TensorProto.INT8
+        else:
+            wtype = g.types.get(w_dq.input[0])
+        if wtype != TensorProto.INT8:
+            continue  # uint8 weights: onnxruntime widens to int16 before multiplying (exact)
+        wi = np.abs(np.asarray(w, np.int64)).reshape(w.shape[0], -1)
+        top2 = np.sort(wi, axis=1)[:, -2:].sum(axis=1) if wi.shape[1] > 1 else wi[:, 0]
+        n = int((top2 > INT16_PAIR_LIMIT).sum())
+        if n:
+            out.append(Violation("int16-saturation", g.name(node),
+                                 f"{n} of {wi.shape[0]} output channels have two int8 weights with |w1| + |w2| = {int(top2.max())} "
+                                 f"> {INT16_PAIR_LIMIT}: u8 x s8 pair sums can saturate int16 on {', '.join(sorted(set(isa) & {'avx2', 'avx512'}))} "
+                                 "without VNNI; use the u8s8_rr (7-bit weights) or u8u8 form there"))
+    return out
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("model", metavar="MODEL.onnx", help="the ONNX graph to check")
-    p.add_argument("--target", choices=["tensorrt"], default="tensorrt", help="rule set (default: tensorrt)")
+    p.add_argument("--target", choices=["tensorrt", "cpu"], default="tensorrt",
+                   help="tensorrt: TensorRT's parser rules (default); cpu: int16 saturation on the --isa instruction sets")
+    p.add_argument("--isa", metavar="LIST", default=None,
+                   help="--target cpu: comma-separated instruction sets to check (edge.isa names, e.g. avx2 or "
+                        "x86_64,avx2,avx512,avx512_vnni); default: this CPU's")
     p.add_argument(
         "--trt-version", choices=TRT_VERSIONS, default="8.5",
         help="8.5: JetPack 5 / AGX Xavier, the strict set (default); 10: JetPack 6 / Orin",
@@ -358,6 +415,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args) -> int:
+    if args.target == "cpu":
+        return _run_cpu(args)
     model = load_onnx(args.model)
     problems = lint_model(model, trt_version=args.trt_version, weights=args.weights)
     label = trt_ops.RULESETS[args.trt_version]["label"]
@@ -368,4 +427,28 @@ def run(args) -> int:
         print(f"{args.model}: {len(problems)} violation(s) of {label} rules")
         return 1
     print(f"{args.model}: ok for {label} ({len(model.graph.node)} nodes, {n_q} QuantizeLinear)")
+    return 0
+
+
+def _run_cpu(args) -> int:
+    from edge.isa import check_names, describe, host_isa
+
+    if args.isa:
+        try:
+            isa = check_names([t.strip() for t in args.isa.split(",") if t.strip()], "--isa")
+        except ValueError as exc:
+            raise UserError(str(exc)) from None
+        if {"avx2", "avx512", "avx512_vnni", "avx_vnni", "amx_int8"} & isa:
+            isa = isa | {"x86_64"}
+    else:
+        isa = host_isa()
+    model = load_onnx(args.model)
+    problems = lint_cpu(model, isa)
+    for v in problems:
+        print(v)
+    n_conv = sum(1 for n in model.graph.node if n.op_type == "Conv")
+    if problems:
+        print(f"{args.model}: {len(problems)} of {n_conv} convolutions can saturate on {describe(isa)}")
+        return 1
+    print(f"{args.model}: exact on {describe(isa)} ({n_conv} convolutions)")
     return 0

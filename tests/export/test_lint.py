@@ -190,3 +190,55 @@ def test_tool_tensorrt_output_passes(tmp_path, make_tiny_model):
     cpu = qz.quantize_core(core, None, "cpu", cache, qz.Precision())
     r = rules(cpu)
     assert {"quant-type", "bias-dq", "weight-dq-initializer"} <= r
+
+
+# ------------------------------------------------------------------------------------------- --target cpu
+
+
+def cpu_conv_graph(w_int, w_type=np.int8, act_type=np.uint8):
+    """x (uint8 activations) -> DQ -> Conv(DQ(int weights)) -> y: onnxruntime's QDQ cpu form."""
+    w = np.asarray(w_int, dtype=w_type).reshape(len(w_int), 1, 1, -1)
+    inits = [_init("x_scale", np.float32(1 / 255)), _init("x_zp", np.array(0, act_type)), _init("w_q", w),
+             _init("w_scale", np.full(w.shape[0], 0.01, np.float32)), _init("w_zp", np.zeros(w.shape[0], w_type))]
+    nodes = [
+        helper.make_node("DequantizeLinear", ["x", "x_scale", "x_zp"], ["x_dq"], name="dq_x"),
+        helper.make_node("DequantizeLinear", ["w_q", "w_scale", "w_zp"], ["w_dq"], name="dq_w", axis=0),
+        helper.make_node("Conv", ["x_dq", "w_dq"], ["y"], name="conv"),
+    ]
+    tx = TensorProto.UINT8 if act_type == np.uint8 else TensorProto.INT8
+    g = helper.make_graph(nodes, "cpu", [helper.make_tensor_value_info("x", tx, [1, 1, 1, w.shape[3]])],
+                          [helper.make_tensor_value_info("y", TensorProto.FLOAT, None)], inits)
+    return helper.make_model(g, opset_imports=[helper.make_opsetid("", 17)])
+
+
+def test_cpu_lint_flags_exactly_the_channels_that_can_saturate():
+    from export.lint import lint_cpu
+
+    avx2, vnni = {"x86_64", "avx2"}, {"x86_64", "avx2", "avx512", "avx512_vnni"}
+    # channel 0: 127 + 2 = 129 > 128 (255 x 129 = 32,895 > 32,767); channel 1: 64 + 64 = 128 fits (32,640)
+    m = cpu_conv_graph([[127, -2, 0, 1], [64, 64, -64, 3]])
+    (v,) = lint_cpu(m, avx2)
+    assert v.rule == "int16-saturation" and "1 of 2 output channels" in v.reason and "= 129 > 128" in v.reason
+    assert lint_cpu(m, vnni) == [] and lint_cpu(m, {"arm64"}) == []  # int32 accumulation
+    assert lint_cpu(cpu_conv_graph([[64, 64, 64, 64]]), avx2) == []  # 7-bit weights never saturate
+    assert lint_cpu(cpu_conv_graph([[200, 200, 3, 4]], w_type=np.uint8), avx2) == []  # U8U8: widened first
+
+
+def test_cpu_lint_command(tmp_path, capsys):
+    p = tmp_path / "c.onnx"
+    onnx.save(cpu_conv_graph([[127, 100, 0, 0]]), p)
+    assert main(["lint", str(p), "--target", "cpu", "--isa", "avx2"]) == 1
+    out = capsys.readouterr().out
+    assert "int16-saturation" in out and "1 of 1 convolutions can saturate" in out
+    assert main(["lint", str(p), "--target", "cpu", "--isa", "avx512_vnni"]) == 0
+    assert "exact on" in capsys.readouterr().out
+    assert main(["lint", str(p), "--target", "cpu", "--isa", "avx9"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--isa" in err[0] and "avx9" in err[0]
+
+
+def test_cpu_lint_of_the_built_forms(tiny_bundle):
+    # the shipped forms, checked as a deployer would on a CPU without VNNI
+    assert main(["lint", str(tiny_bundle / "int8_cpu_u8s8_rr.onnx"), "--target", "cpu", "--isa", "avx2"]) == 0
+    assert main(["lint", str(tiny_bundle / "int8_cpu_u8s8_rr_160x96.onnx"), "--target", "cpu", "--isa", "avx2,avx512"]) == 0
+    assert main(["lint", str(tiny_bundle / "int8_cpu.onnx"), "--target", "cpu", "--isa", "avx2"]) == 1
