@@ -461,7 +461,9 @@ def test_batch_n_equals_n_times_batch_1(content_bundles):
     raw = two.raw(x)
     assert raw.shape == (5, rows_for(128, 64), NO)
     for i in range(5):
-        np.testing.assert_allclose(raw[i], one.raw(x[i : i + 1])[0], atol=1e-5)
+        # a 3-term dot product and an add in float32: a few units in the last place of values up to
+        # ~180 px, whichever kernel another batch size or CPU selects
+        np.testing.assert_allclose(raw[i], one.raw(x[i : i + 1])[0], rtol=1e-6, atol=1e-6)
     np.testing.assert_allclose(one.raw(x[0]), one.raw(x[:1]), atol=0)  # a single unbatched image
 
 
