@@ -45,6 +45,7 @@ from calib.atomic import atomic_write_text
 from calib.errors import UserError
 from calib._cli import StderrHandler
 from edge.config import DaemonConfig, resolve_path
+from edge.isa import host_info
 from edge.metrics import CpuMeter, MetricsServer, rss_bytes
 from edge.scheduler import MonotonicClock, PlanAnalysis, Scheduler, analyze, measure_latency
 from edge.sources.base import BadCameraFrame, CameraFrame, Pose, Scan, check_frame
@@ -1239,6 +1240,7 @@ class Daemon:
             "duration_s": round(time.monotonic() - self.t_run0, 3),
             "stopped_by": self._stop_reason,
             "config": self.config_path,
+            "host": host_info(),
             "mode": self.mode,
             "rate_hz": rc.hz,
             "bar": {"min_rate_hz": rc.hz, "max_gap_ms": round(bar_gap, 3)},
@@ -1286,6 +1288,15 @@ def format_summary(s: dict) -> str:
     lines = [f"run {s['duration_s']:.1f} s ({s['stopped_by']}), mode {s['mode']}, plan {s['plan']['plan']}, "
              f"guarantee {str(s['guarantee']).lower()}, held {str(s['guarantee_held']).lower()}, "
              f"deadline misses {s['deadline_misses']}"]
+    lad, det = s.get("ladder"), s.get("detector") or {}
+    if lad:
+        cost = lad.get("map50_cost_points")
+        lines.append(f"rung {lad['chosen']}: graph {lad['graph']}" + (f", val mAP50 {lad['map50']:.4f}" if lad.get("map50") is not None else "")
+                     + (f" ({cost:.2f} points below the top rung)" if cost else "")
+                     + f"; {len(lad['rungs'])} rung(s) tried" + (" (pinned)" if lad.get("pinned") else ""))
+    if det.get("selection"):
+        lines.append(f"detector: {det['selection'].get('chosen')} ({det.get('form')}): {det['selection'].get('reason')}; "
+                     f"CPU {det['selection'].get('host')}")
     lines.append(f"{'camera':14s} {'Hz':>6s} {'max gap ms':>10s} {'inferences':>10s} {'extra':>5s} {'stalls':>6s} {'bad frames':>10s}")
     for c, m in s["cameras"].items():
         hz = m["achieved_hz"]

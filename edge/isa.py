@@ -192,3 +192,23 @@ def describe(isa: Iterable[str]) -> str:
             INT16_PAIRS: "no VNNI: U8S8 may saturate, U8U8 / 7-bit weights are exact",
             NO_INT8: "no known INT8 kernel"}[k]
     return f"{' '.join(s) or 'unknown'} ({note})"
+
+
+def cpu_model() -> str:
+    """The CPU's model name (``/proc/cpuinfo``, else ``platform.processor()``)."""
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8", errors="replace") as f:
+            for line in f:
+                key, _, value = line.partition(":")
+                if key.strip().lower() in ("model name", "hardware", "cpu model") and value.strip():
+                    return value.strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine() or "unknown"
+
+
+def host_info() -> dict:
+    """What run summaries record about the host: CPU model, cores, ISA names, INT8 kernel class."""
+    isa = host_isa()
+    return {"cpu": cpu_model(), "cores": os.cpu_count(), "isa": sorted(isa), "int8_kernel": int8_kernel(isa),
+            "exact_int8_forms": list(exact_forms(isa))}
