@@ -34,7 +34,7 @@ from calib.atomic import atomic_write_text  # noqa: F401 (re-exported for train)
 from calib.errors import UserError
 from models import metrics as mt
 from models.data import DataConfig, YoloDataset, BatchLoader, load_data_config
-from models.postprocess import non_max_suppression
+from edge.postprocess import postprocess
 
 log = logging.getLogger(__name__)
 
@@ -181,6 +181,24 @@ def torch_predictor(model) -> Callable[[np.ndarray], np.ndarray]:
     return predict
 
 
+#: candidates per image entering NMS: the robot's cap (edge.detector's max_candidates)
+MAX_CANDIDATES = 30000
+
+
+def detections(output: np.ndarray, conf: float, iou: float, max_det: int, max_candidates: int = MAX_CANDIDATES) -> np.ndarray:
+    """One image's decoded (N, 5 + nc) output -> (n, 6) ``x1 y1 x2 y2 conf cls`` in network-input
+    pixels, highest first: the robot's post-processing (``edge.postprocess.postprocess``: score
+    ``obj * cls`` strictly above ``conf`` for every class, multi-label as upstream's val, the robot's
+    candidate cap, class-aware NMS), so a mAP measured here is the mAP of what the robot keeps."""
+    nc = output.shape[-1] - 5
+    thr = np.full(nc, conf, np.float32)
+    boxes, scores, classes = postprocess(output, thr, None, iou=iou, max_det=max_det, multi_label=True,
+                                         max_candidates=max_candidates)
+    out = np.empty((len(scores), 6), np.float32)
+    out[:, :4], out[:, 4], out[:, 5] = boxes, scores, classes
+    return out
+
+
 def predict_dataset(predict: Callable, dataset: YoloDataset, *, batch: int = 8, workers: int = 2, conf: float = 0.001,
                     iou: float = 0.6, max_det: int = 300, input_format: str = "float_nchw_rgb",
                     progress: bool = True, desc: str = "eval"):
@@ -206,7 +224,7 @@ def predict_dataset(predict: Callable, dataset: YoloDataset, *, batch: int = 8, 
         if out.ndim != 3 or out.shape[0] != len(b) or out.shape[2] != dataset.nc + 5:
             raise UserError(f"the model returned shape {tuple(out.shape)} for a batch of {len(b)}; expected "
                             f"({len(b)}, N, {dataset.nc + 5}) decoded predictions (nc={dataset.nc})")
-        per = non_max_suppression(out, conf, iou, max_det, multi_label=True)
+        per = [detections(o, conf, iou, max_det) for o in out]
         t_nms += time.perf_counter() - t1
         t_pred += t1 - t0
         for s, d in zip(b.samples, per):

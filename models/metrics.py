@@ -1,7 +1,7 @@
 """Detection metrics: COCO mAP (pycocotools or faster-coco-eval), matching, F1-optimal thresholds.
 
 Ground truth per image: (n, 5) ``cls x1 y1 x2 y2``; detections per image: (m, 6)
-``x1 y1 x2 y2 conf cls`` (what :mod:`models.postprocess` returns), both in the same pixels.
+``x1 y1 x2 y2 conf cls`` (what :func:`models.evaluate.detections` returns: the robot's post-processing), both in the same pixels.
 
 * mAP50 and mAP50-95 are COCO's (IoU 0.50:0.95, area all, 100 detections per image), computed
   by pycocotools or faster-coco-eval; AP is never computed here by hand.

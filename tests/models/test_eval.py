@@ -12,7 +12,7 @@ import pytest
 from calib.errors import UserError
 from models import metrics as mt
 from models.evaluate import evaluate, score
-from models.postprocess import nms_image, non_max_suppression
+from models.evaluate import detections
 
 COLORS = [(0, 0, 255), (0, 255, 0), (255, 0, 0)]  # BGR per class
 NAMES = ["red", "green", "blue"]
@@ -67,7 +67,8 @@ def colour_detector(shift=0.0, layout="float_nchw_rgb"):
 # ------------------------------------------------------------------------------------------ NMS
 
 
-def test_nms_is_class_aware_and_filters_confidence():
+def test_evaluation_keeps_what_the_robot_keeps():
+    """Evaluation runs the robot's post-processing (edge.postprocess), multi-label, class-aware."""
     # Rows: cx cy w h obj c0 c1.  A and B overlap (IoU 0.81) in class 0; C sits on A in class 1;
     # D is far away with low confidence.
     pred = np.array([
@@ -76,23 +77,26 @@ def test_nms_is_class_aware_and_filters_confidence():
         [50, 50, 20, 20, 0.7, 0.0, 1.0],  # C: other class, kept
         [200, 200, 10, 10, 0.1, 1.0, 0.0],  # D: conf 0.1
     ], np.float32)
-    out = nms_image(pred, conf_thres=0.25, iou_thres=0.5)
+    out = detections(pred, 0.25, 0.5, 300)
     np.testing.assert_allclose(out, [[40, 40, 60, 60, 0.9, 0], [40, 40, 60, 60, 0.7, 1]], atol=1e-5)
-    assert len(nms_image(pred, conf_thres=0.05, iou_thres=0.5)) == 3
-    assert len(nms_image(pred, conf_thres=0.25, iou_thres=0.9)) == 3  # IoU 0.81 < 0.9: B survives
-    assert len(nms_image(pred, 0.25, 0.5, agnostic=True)) == 1
-    # multi_label: one box listed for each class above the threshold.
+    assert len(detections(pred, 0.05, 0.5, 300)) == 3
+    assert len(detections(pred, 0.25, 0.9, 300)) == 3  # IoU 0.81 < 0.9: B survives
+    # multi-label: one box listed for each class above the threshold (upstream's val)
     two = np.array([[50, 50, 20, 20, 1.0, 0.6, 0.5]], np.float32)
-    assert len(nms_image(two, 0.3, 0.5, multi_label=True)) == 2
-    assert len(nms_image(two, 0.3, 0.5, multi_label=False)) == 1
+    assert len(detections(two, 0.3, 0.5, 300)) == 2
     many = np.tile(pred[3], (50, 1))
     many[:, 0] = np.arange(50) * 30
     many[:, 4] = np.linspace(0.9, 0.5, 50)
-    out = non_max_suppression(many[None], 0.25, 0.5, max_det=7)[0]
+    out = detections(many, 0.25, 0.5, max_det=7)
     assert len(out) == 7 and (np.diff(out[:, 4]) <= 0).all()
-    # Only the max_nms most confident candidates enter NMS.
-    out = nms_image(many[::-1].copy(), 0.25, 0.5, max_det=300, max_nms=10)
+    # only the max_candidates best enter NMS (the robot's cap)
+    out = detections(many[::-1].copy(), 0.25, 0.5, 300, max_candidates=10)
     np.testing.assert_allclose(np.sort(out[:, 4])[::-1], many[:10, 4], rtol=1e-6)
+    # the same as the robot's own call
+    from edge.postprocess import postprocess
+
+    b, sc, c = postprocess(many, np.full(2, 0.25, np.float32), None, iou=0.5, max_det=300, multi_label=True)
+    np.testing.assert_array_equal(detections(many, 0.25, 0.5, 300), np.column_stack([b, sc, c]).astype(np.float32))
 
 
 # ------------------------------------------------------------------------------------------ mAP
