@@ -31,7 +31,7 @@ from calib.errors import UserError
 __all__ = [
     "BEGIN", "END", "atomic_write_bytes", "atomic_write_text", "fmt", "md_table", "render_markdown", "readme_section",
     "replace_block", "update_readme", "plot_stages", "plot_accuracy", "plot_e2e", "write_outputs", "stage_table",
-    "feasibility_table", "hotpath_table", "e2e_tables", "add_arguments", "run",
+    "feasibility_table", "hotpath_table", "e2e_tables", "picks_table", "pick_sentence", "isa_line", "add_arguments", "run",
 ]
 
 BEGIN = "<!-- bench:begin -->"
@@ -83,15 +83,23 @@ def _size(imgsz) -> str:
     return f"{imgsz[0]}x{imgsz[1]}"
 
 
+def _x(v, spec: str = ".2f") -> str:
+    """A ratio as ``1.23x`` (``-`` when unknown)."""
+    return fmt(v, spec) + ("x" if v is not None and isinstance(v, (int, float)) and math.isfinite(v) else "")
+
+
 def stage_table(rows: list[dict], accuracy: bool = False) -> str:
-    """The detector-stage table (rows of :func:`bench.stages.stage_rows`)."""
-    headers = ["stage", "threads", "batch", "p50 ms", "p90 ms", "p99 ms", "frames/s", "frame to output ms",
-               "speed-up", "speed-up frame to output", "GMACs", "GMAC/s", "% of peak", "params", "MB"]
+    """The detector-stage table (rows of :func:`bench.stages.stage_rows`): the INT8 forms side by
+    side, whether each is exact on the instruction sets the run had, and the Detector's pick
+    (rows of results written before these columns existed show ``-``)."""
+    headers = ["stage", "INT8 form", "exact here", "pick", "threads", "batch", "p50 ms", "p90 ms", "p99 ms", "frames/s",
+               "frame to output ms", "speed-up", "speed-up frame to output", "GMACs", "GMAC/s", "% of peak", "params", "MB"]
     if accuracy:
         headers += ["mAP50", "mAP50-95"]
     body = []
     for r in rows:
-        line = [r["label"], r.get("threads_label", r["threads"]), r["batch"], fmt(r["p50_ms"]), fmt(r["p90_ms"]), fmt(r["p99_ms"]),
+        line = [r["label"], r.get("form") or "-", fmt(r.get("exact_here")), "**pick**" if r.get("pick") else "",
+                r.get("threads_label", r["threads"]), r["batch"], fmt(r["p50_ms"]), fmt(r["p90_ms"]), fmt(r["p99_ms"]),
                 fmt(r["throughput_fps"], ".2f"), fmt(r["frame_to_output_ms"]), fmt(r.get("speedup"), ".2f") + ("x" if r.get("speedup") else ""),
                 fmt(r.get("speedup_frame_to_output"), ".2f") + ("x" if r.get("speedup_frame_to_output") else ""),
                 fmt(r["gmacs"], ".1f"), fmt(r["gmac_s"], ".0f"), fmt(r.get("pct_of_peak"), ".0f"),
@@ -99,7 +107,37 @@ def stage_table(rows: list[dict], accuracy: bool = False) -> str:
         if accuracy:
             line += [fmt(r.get("map50"), ".4f"), fmt(r.get("map50_95"), ".4f")]
         body.append(line)
-    return md_table(headers, body, "l" + "r" * (len(headers) - 1))
+    return md_table(headers, body, "llll" + "r" * (len(headers) - 4))
+
+
+def picks_table(picks: list[dict]) -> str:
+    """Per model, size, threads and batch: what the Detector's cpu target would run here
+    (:func:`bench.stages.detector_picks`) and where its speed-up comes from."""
+    body = []
+    for p in picks:
+        fastest = p.get("fastest_int8_stage")
+        if fastest:
+            fastest = f"{fastest} ({fmt(p.get('fastest_int8_p50_ms'))} ms{'' if p.get('fastest_int8_exact') else ', not exact here'})"
+        body.append([p["model"], _size(p["imgsz"]), p.get("threads_label", p["threads"]), p["batch"], f"**{p['stage']}**", p.get("form"),
+                     fmt(p["p50_ms"]), fmt(p.get("baseline_p50_ms")), _x(p.get("speedup")), _x(p.get("speedup_frame_to_output")),
+                     _x(p.get("prune_relu_speedup")), f"{_x(p.get('int8_speedup'))} ({p.get('best_int8_form') or '-'})",
+                     _x(p.get("int8_ceiling")), fastest or "-", ", ".join(p.get("not_exact_here") or []) or "-"])
+    return md_table(["model", "input", "threads", "batch", "Detector pick", "form", "p50 ms", "FP32 SiLU p50 ms", "speed-up",
+                     "speed-up frame to output", "pruning + ReLU (FP32)", "INT8 over FP32 (best exact form)", "INT8 ceiling per MAC",
+                     "fastest INT8 of any form", "timed, not exact here"], body, "llrrllrrrrrrrll")
+
+
+def isa_line(results: dict) -> str | None:
+    """One sentence: the instruction sets the run had and what they mean for INT8 (None for
+    results written before they were recorded)."""
+    isa = results.get("host_isa")
+    if isa is None:
+        return None
+    text = results.get("isa_text") or " ".join(isa)
+    forced = results.get("isa_override")
+    return (f"instruction sets: {text}; onnxruntime's INT8 kernel class here: `{results.get('int8_kernel')}`; INT8 forms exact "
+            f"here: {', '.join(results.get('exact_forms') or []) or 'none'}"
+            + (f" (EARLAP_ISA={forced} replaced the detected set; the timings are this CPU's)" if forced else ""))
 
 
 def hotpath_table(rows: list[dict]) -> str:
@@ -178,9 +216,14 @@ def headline(results: dict) -> list[str]:
             for st in ("int8-cpu", "int8-cpu-img"):
                 if st in pick and pick[st].get("speedup"):
                     r = pick[st]
+                    caveat = " (not exact on this CPU: U8S8 may saturate without VNNI)" if r.get("exact_here") is False else ""
                     out.append(f"{model} {_size(imgsz)}, {labels.get(str(t), t)} threads, batch 1: {r['label']} runs "
                                f"**{r['speedup']:.2f}x** faster than the FP32 SiLU graph ({r['p50_ms']:.1f} vs "
-                               f"{pick['fp32-silu']['p50_ms']:.1f} ms; frame to output {r['speedup_frame_to_output']:.2f}x).")
+                               f"{pick['fp32-silu']['p50_ms']:.1f} ms; frame to output {r['speedup_frame_to_output']:.2f}x){caveat}.")
+        p = next((p for p in (results.get("stages") or {}).get("picks") or []
+                  if p["model"] == model and tuple(p["imgsz"]) == imgsz and p["threads"] == t and p["batch"] == 1), None)
+        if p is not None:
+            out.append(pick_sentence(p, results))
     feas = results.get("feasibility") or {}
     big = feas.get("largest")
     if big:
@@ -189,6 +232,36 @@ def headline(results: dict) -> list[str]:
     elif feas.get("rows"):
         out.append(f"No measured model/input holds {feas['rows'][0]['cameras']} cameras x {feas['rows'][0]['rate_hz']:g} Hz on this machine.")
     return out
+
+
+def pick_sentence(p: dict, results: dict | None = None) -> str:
+    """The Detector's pick on this host as a sentence: its speed-up over FP32 SiLU, what pruning +
+    ReLU and INT8 each give, and the INT8 ceiling of this kernel class."""
+    results = results or {}
+    from edge.isa import ISA_NAMES
+
+    names = p.get("host_isa") or results.get("host_isa") or []
+    isa = " ".join(sorted(names, key=lambda n: ISA_NAMES.index(n) if n in ISA_NAMES else len(ISA_NAMES))) or "this CPU"
+    s = (f"{p['model']} {_size(p['imgsz'])}, {p.get('threads_label', p['threads'])} threads, batch {p['batch']}, on {isa} "
+         f"(INT8 kernel `{p.get('int8_kernel')}`): the Detector would pick **{p['stage']}** ({p.get('form')}), ")
+    if p.get("speedup"):
+        s += (f"**{p['speedup']:.2f}x** faster than the FP32 SiLU graph ({p['p50_ms']:.1f} vs {fmt(p.get('baseline_p50_ms'))} ms; "
+              f"frame to output {_x(p.get('speedup_frame_to_output'))})")
+    else:
+        s += f"{p['p50_ms']:.1f} ms"
+    parts = []
+    if p.get("prune_relu_speedup"):
+        parts.append(f"pruning + ReLU give {p['prune_relu_speedup']:.2f}x (FP32 SiLU against {p.get('fp32_stage')})")
+    if p.get("int8_speedup"):
+        parts.append(f"INT8 {p['int8_speedup']:.2f}x over that FP32 graph in its best exact form ({p.get('best_int8_form')})")
+    if p.get("int8_ceiling"):
+        parts.append(f"against an instruction-level ceiling of {p['int8_ceiling']:.2f}x per MAC from INT8 on this kernel class")
+    if parts:
+        s += ": " + "; ".join(parts)
+    if p.get("fastest_int8_stage") and not p.get("fastest_int8_exact"):
+        s += (f". The fastest INT8 graph, {p['fastest_int8_stage']} ({fmt(p.get('fastest_int8_p50_ms'))} ms), is not exact here "
+              "and is not a candidate")
+    return s + "."
 
 
 def render_markdown(results: dict) -> str:
@@ -200,6 +273,7 @@ def render_markdown(results: dict) -> str:
     L = [f"# edge-bench results: `{m['machine_id']}`", ""]
     L += [f"- machine: {describe(m)}",
           f"- run: {results['created_utc']}, `{results['command']}`, mode **{results['mode']}**, {results['duration_s']:.0f} s",
+          *([f"- {isa_line(results)}"] if isa_line(results) else []),
           f"- weights: {results['settings'].get('weights_note')}",
           f"- onnxruntime CPU provider, spinning off, one inter-op thread; OpenCV hot path on one thread; seeds fixed "
           f"({results['settings'].get('seed')}); p50/p90/p99 over interleaved rounds after one warm-up run.", ""]
@@ -222,9 +296,21 @@ def render_markdown(results: dict) -> str:
                 L += [f"Pruning: {pr['achieved']:.1%} of {pr['params_before']:,} parameters removed (target {pr['target']:.1%}, "
                       f"round_to {pr['round_to']}, ratio {pr['ratio']}).", ""]
             L += [stage_table(rs, acc), ""]
+        if st.get("picks"):
+            L += ["## What the Detector would pick here", "",
+                  "Per model, threads and batch: the fastest of the pruned + ReLU FP32 image-input graph and the INT8 image-input "
+                  "forms that are exact on this CPU's instruction sets (as `edge.detector`'s cpu target chooses; a form that may "
+                  "saturate here is timed above but never picked). 'pruning + ReLU' = FP32 SiLU / that FP32 graph; 'INT8 over "
+                  "FP32' = that FP32 graph / the fastest exact INT8 form; the ceiling is what INT8 itself can give per "
+                  "multiply-accumulate on this kernel class (without VNNI an int8 MAC costs three AVX2/AVX-512 instructions per "
+                  "32/64 lanes where VNNI needs one: 4/3), memory traffic not counted.", "",
+                  picks_table(st["picks"]), ""]
     if results.get("bundles"):
         L += ["## Bundles", "", "Every graph of the given bundles at its static batch; speed-ups against the bundle's own FP32 graph.", "",
               stage_table(results["bundles"], any(r.get("map50") is not None for r in results["bundles"])), ""]
+        if results.get("bundle_picks"):
+            L += ["The bundle graph the Detector would pick here (its accuracy check against the FP32 graph not applied):", "",
+                  picks_table(results["bundle_picks"]), ""]
     if results.get("hotpath"):
         L += ["## Hot path", "", "Per call, one thread; '% of one core on the robot' = p50 x calls per second (5 cameras x 25 Hz "
               "frames for sharpness, 10 Hz scans, 25 inferences per second for detector pre/post).", "",
@@ -265,6 +351,8 @@ def readme_section(results: dict, results_dir: str | os.PathLike, relative_to: s
 
     L = [f"### Benchmarks on `{m['machine_id']}` ({results['mode']} run, {results['created_utc']})", "",
          f"{describe(m)}. Generated by `{results['command']}`; every table: [{rel}/results.md]({rel}/results.md).", ""]
+    if isa_line(results):
+        L += [isa_line(results)[0].upper() + isa_line(results)[1:] + ".", ""]
     L += [f"- {h}" for h in headline(results)]
     L.append("")
     st = results.get("stages") or {}
@@ -278,6 +366,10 @@ def readme_section(results: dict, results_dir: str | os.PathLike, relative_to: s
                 L += [f"Detector stages, {model} {_size(imgsz)}, {results.get('thread_labels', {}).get(str(t), t)} threads, batch 1; "
                       f"weights: {results['settings'].get('weights_note')}.", "",
                       stage_table(pick, any(r.get("map50") is not None for r in pick)), ""]
+        picks = [p for p in st.get("picks") or [] if p["batch"] == 1 and p["threads"] == t]
+        if picks:
+            L += ["What the Detector would pick on this CPU (fastest of the FP32 image-input graph and the INT8 forms exact here), "
+                  "batch 1:", "", picks_table(picks), ""]
     if results.get("hotpath"):
         L += ["Hot path per call, one thread (ours in bold; '% of one core' at the robot's call rates):", "",
               hotpath_table(results["hotpath"]), ""]

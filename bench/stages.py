@@ -8,11 +8,18 @@ The stages (:data:`STAGES`), all built with export/'s own functions from one mod
 ``pruned``                channel-pruned (``export.prune.prune_to_target``, ``--prune-size``,
                           ``--round-to``), still SiLU, FP32
 ``relu``                  pruned + SiLU->ReLU (``export.activation.swap_to_relu``), FP32
+``relu-img``              the same with the uint8 NHWC image input (cast/scale/transpose inside
+                          the graph): the FP32 graph a bundle ships, the Detector's fallback
 ``int8-trt``              the ``tensorrt`` INT8 form (symmetric int8 QDQ), run on the CPU for
                           reference: it is what TensorRT needs, not what a CPU runs fast
-``int8-cpu``              the ``cpu`` INT8 form (U8S8 QDQ), float input
+``int8-cpu``              the ``cpu`` INT8 form U8S8 (QDQ), float input
 ``int8-cpu-img``          the same with the uint8 NHWC image input (cast/scale/transpose inside
                           the graph, the first QuantizeLinear folded away): the deployable graph
+                          on CPUs with VNNI
+``int8-cpu-rr-img``       the ``cpu`` form U8S8 with 7-bit weights (``reduce_range``), image input
+``int8-cpu-u8u8-img``     the ``cpu`` form U8U8, image input
+``int8-cpu-s8s8-img``     the ``cpu`` form S8S8, image input (int8 activations: the first
+                          QuantizeLinear is not folded, its zero point is not uint8)
 ========================  =====================================================================
 
 The ReLU-based stages take BGR (the R/B swap is folded into the first convolution by
@@ -31,6 +38,17 @@ from other processes hits every stage alike. The number of rounds fits a time bu
 share of the measured peak (``bench.peaks``), file size, and for float-input graphs the host
 conversion of letterboxed uint8 frames to float NCHW that a deployment pays on top ("frame to
 output").
+
+INT8 forms and the host (:mod:`edge.isa`): every INT8 row names its form and whether that form
+computes exactly what its graph says on the instruction sets it ran on (``exact_here``,
+``edge.isa.exact_forms``; on x86 without VNNI U8S8 and S8S8 may saturate VPMADDUBSW's int16
+pairs). A form that is not exact here is still timed, its ratio is informative, but it is never
+the pick. :func:`detector_picks` gives, per model, size, threads and batch, the row the
+Detector's ``cpu`` target would choose: the fastest of the FP32 image-input graph and the INT8
+image-input forms that are exact here and right for this CPU (``edge.isa.form_isa``, the label a
+bundle gives the form), with its speed-up over ``fp32-silu``, what pruning + ReLU and INT8 each
+contribute, and the per-MAC ceiling of INT8 over FP32 on this kernel class
+(:func:`int8_ceiling`).
 """
 
 from __future__ import annotations
@@ -49,20 +67,34 @@ from calib.errors import UserError
 
 log = logging.getLogger(__name__)
 
-__all__ = ["STAGES", "STAGE_LABELS", "BuiltGraph", "GraphBuilder", "time_interleaved", "host_conversion_ms",
-           "stage_rows", "random_frames", "session", "BASELINE"]
+__all__ = ["STAGES", "STAGE_LABELS", "STAGE_FORMS", "DEPLOYABLE", "FP32_DEPLOYABLE", "BuiltGraph", "GraphBuilder",
+           "time_interleaved", "host_conversion_ms", "stage_rows", "detector_picks", "int8_ceiling", "isa_record",
+           "random_frames", "session", "BASELINE"]
 
 #: stage key -> (label, model, precision, target, image input)
 STAGES: dict[str, tuple[str, str, str, str | None, bool]] = {
     "fp32-silu": ("FP32 SiLU (upstream-equivalent export)", "base", "fp32", None, False),
     "pruned": ("pruned, FP32 SiLU", "pruned", "fp32", None, False),
     "relu": ("pruned + ReLU, FP32", "relu", "fp32", None, False),
+    "relu-img": ("pruned + ReLU, FP32, uint8 image input", "relu", "fp32", None, True),
     "int8-trt": ("pruned + ReLU, INT8 tensorrt form (QDQ s8s8)", "relu", "int8", "tensorrt", False),
     "int8-cpu": ("pruned + ReLU, INT8 cpu form (QDQ U8S8)", "relu", "int8", "cpu", False),
-    "int8-cpu-img": ("pruned + ReLU, INT8 cpu form, uint8 image input", "relu", "int8", "cpu", True),
+    "int8-cpu-img": ("pruned + ReLU, INT8 cpu form U8S8, uint8 image input", "relu", "int8", "cpu", True),
+    "int8-cpu-rr-img": ("pruned + ReLU, INT8 cpu form U8S8 7-bit weights, uint8 image input", "relu", "int8", "cpu", True),
+    "int8-cpu-u8u8-img": ("pruned + ReLU, INT8 cpu form U8U8, uint8 image input", "relu", "int8", "cpu", True),
+    "int8-cpu-s8s8-img": ("pruned + ReLU, INT8 cpu form S8S8, uint8 image input", "relu", "int8", "cpu", True),
 }
 STAGE_LABELS = {k: v[0] for k, v in STAGES.items()}
 BASELINE = "fp32-silu"
+#: INT8 stage -> its form (edge.isa.INT8_FORMS). The tensorrt form runs on the CPU as S8S8 does
+#: (int8 activations and weights; onnxruntime shifts the activations to uint8 on x86), so its
+#: exactness on the host is S8S8's.
+STAGE_FORMS = {"int8-trt": "s8s8", "int8-cpu": "u8s8", "int8-cpu-img": "u8s8", "int8-cpu-rr-img": "u8s8_rr",
+               "int8-cpu-u8u8-img": "u8u8", "int8-cpu-s8s8-img": "s8s8"}
+#: the FP32 graph a bundle ships (the Detector's cpu target may always fall back to it)
+FP32_DEPLOYABLE = "relu-img"
+#: stages the Detector's cpu target may choose among (image input, what a bundle holds)
+DEPLOYABLE = (FP32_DEPLOYABLE, "int8-cpu-img", "int8-cpu-rr-img", "int8-cpu-u8u8-img", "int8-cpu-s8s8-img")
 
 
 @dataclass
@@ -82,6 +114,9 @@ class BuiltGraph:
     act: str
     label: str = ""
     extra: dict = field(default_factory=dict)
+    form: str | None = None  # INT8 form (edge.isa.INT8_FORMS) as the CPU runs it; None for FP32
+    deployable: bool = False  # a graph the Detector's cpu target may choose (image input, in a bundle)
+    isa: list[str] | None = None  # the instruction sets it is right for (bundle label); None: form_isa(form)
 
     @property
     def file_mb(self) -> float:
@@ -270,40 +305,55 @@ class GraphBuilder:
     def graph(self, stage: str, imgsz, batch: int = 1) -> BuiltGraph:
         """The stage's graph at ``imgsz`` (W, H) and static ``batch``, built if not yet in ``work``.
 
-        FP32 stages are the model's core graph itself; INT8 stages its quantized copy; the image
-        stage the quantized graph with the uint8 image input attached. Every file is written
+        FP32 stages are the model's core graph itself (``relu-img``: with the uint8 image input
+        attached); INT8 stages its quantized copy in the stage's form (``export.quantize.quantize_core``);
+        the image stages the quantized graph with the uint8 image input attached, the first
+        QuantizeLinear folded away where its zero point is uint8 (not S8S8). Every file is written
         atomically, so an interrupted build never leaves a graph that a reused cache would trust."""
         if stage not in STAGES:
             raise UserError(f"unknown stage {stage!r}; known: {', '.join(STAGES)}")
         label, key, precision, target, image = STAGES[stage]
+        form = STAGE_FORMS.get(stage)
         imgsz = (int(imgsz[0]), int(imgsz[1]))
         if target is None:
             p = self._core(key, imgsz, batch)
+            if image:
+                p = self._with_image_input(p, self._name(f"{key}-image", imgsz, batch), fold=False)
         else:
             from export.onnx_export import save_onnx
 
-            p = self._name(f"q-{target}", imgsz, batch)
+            # the U8S8 files keep their old names (a --cache of an earlier run stays valid)
+            what = f"q-{target}" if target != "cpu" or form == "u8s8" else f"q-{target}-{form}"
+            p = self._name(what, imgsz, batch)
             if not p.exists():
                 from export import quantize as qz
 
                 ranges = self._ranges(imgsz)
                 core = self._core(key, imgsz, batch)
                 t0 = time.perf_counter()
-                save_onnx(qz.quantize_core(core, None, target, ranges, qz.Precision()), p)
+                kw = {"form": form} if target == "cpu" else {}
+                save_onnx(qz.quantize_core(core, None, target, ranges, qz.Precision(), **kw), p)
                 self.build_s[p.name] = time.perf_counter() - t0
             if image:
-                q, p = p, self._name(f"q-{target}-image", imgsz, batch)
-                if not p.exists():
-                    import onnx
-
-                    from export.onnx_export import attach_image_input
-
-                    t0 = time.perf_counter()
-                    save_onnx(attach_image_input(onnx.load(str(q)), fold_first_q=True), p)
-                    self.build_s[p.name] = time.perf_counter() - t0
+                p = self._with_image_input(p, self._name(f"{what}-image", imgsz, batch), fold=form != "s8s8")
         params, gmacs = self.model_numbers(key, imgsz)
         return BuiltGraph(stage, self.cfg, imgsz, batch, p, precision, "uint8_nhwc" if image else "float32_nchw",
-                          "bgr" if key == "relu" else "rgb", params, gmacs, "relu" if key == "relu" else "silu", label)
+                          "bgr" if key == "relu" else "rgb", params, gmacs, "relu" if key == "relu" else "silu", label,
+                          form=form, deployable=stage in DEPLOYABLE)
+
+    def _with_image_input(self, src: Path, dst: Path, fold: bool) -> Path:
+        """``src`` with the uint8 NHWC image input (``export.onnx_export.attach_image_input``) at ``dst``.
+        ``fold``: replace a leading uint8 QuantizeLinear/DequantizeLinear pair (attach_image_input
+        itself leaves any other zero-point type alone)."""
+        if not dst.exists():
+            import onnx
+
+            from export.onnx_export import attach_image_input, save_onnx
+
+            t0 = time.perf_counter()
+            save_onnx(attach_image_input(onnx.load(str(src)), fold_first_q=fold), dst)
+            self.build_s[dst.name] = time.perf_counter() - t0
+        return dst
 
 
 def _export_core(prepared, imgsz, batch: int):
@@ -391,17 +441,63 @@ def host_conversion_ms(frames_u8: np.ndarray, runs: int = 15) -> float:
 # ---------------------------------------------------------------------------------------------- rows
 
 
+def isa_record(isa=None) -> dict:
+    """What the results say about the instruction sets a run had: ``host_isa`` (sorted canonical
+    names, :func:`edge.isa.host_isa` unless ``isa`` is given), the integer-GEMM ``int8_kernel``
+    class, the ``exact_forms`` there, a human line, and ``isa_override``: the ``EARLAP_ISA`` value
+    when it replaced the detected set (the timings are still this CPU's)."""
+    from edge import isa as eisa
+
+    forced = os.environ.get("EARLAP_ISA") if isa is None else None
+    s = frozenset(eisa.host_isa() if isa is None else isa)
+    return {"host_isa": sorted(s), "int8_kernel": eisa.int8_kernel(s), "exact_forms": list(eisa.exact_forms(s)),
+            "isa_text": eisa.describe(s), "isa_override": forced or None}
+
+
+def int8_ceiling(isa) -> tuple[float | None, str]:
+    """The most INT8 itself can gain per multiply-accumulate over FP32 on a CPU with ``isa``,
+    counted in SIMD instructions per lane, and why.
+
+    x86 without VNNI (edge.isa's ``int16-pairs``): an FP32 FMA does one MAC per 32-bit lane (8 per
+    AVX2 register, 16 per AVX-512); a u8 x s8 MAC takes VPMADDUBSW + VPMADDWD + VPADDD for the 32
+    (64) byte lanes of a register, three instructions where FP32 needs four FMAs for as many
+    MACs: 32 / 3 / 8 = 4/3, about 1.3x. With VNNI one VPDPBUSD does them: 4x. Anything else
+    (AMX tiles, ARM) has no single instruction ratio here: None. Memory traffic is not counted
+    (INT8 moves a quarter of the bytes), so a memory-bound graph can beat the ceiling; pruning and
+    ReLU give the rest of a speed-up."""
+    from edge import isa as eisa
+
+    s = set(isa)
+    k = eisa.int8_kernel(s)
+    if k == eisa.INT16_PAIRS:
+        return 4.0 / 3.0, ("no VNNI: an int8 MAC costs VPMADDUBSW + VPMADDWD + VPADDD per 32/64 lanes, "
+                           "3 instructions where FP32 needs 4 FMAs, so 4/3 per MAC")
+    if k == eisa.INT32_ACCUMULATE and "x86_64" in s and "amx_int8" not in s:
+        return 4.0, "VNNI: one VPDPBUSD per 32/64 int8 MACs where FP32 needs 4 FMAs, so 4x per MAC"
+    return None, "no instruction-level ceiling stated for this CPU"
+
+
 def stage_rows(measured: list[tuple[BuiltGraph, int, dict]], peaks: dict, host_ms: dict, thread_labels: dict | None = None,
-               accuracy: dict | None = None, baseline: str = BASELINE) -> list[dict]:
+               accuracy: dict | None = None, baseline: str = BASELINE, isa=None) -> list[dict]:
     """Table rows from ``(graph, threads, timing)`` triples (timing: a :func:`time_interleaved` entry).
 
     ``peaks``: :func:`bench.peaks.measure_peaks`'s dict (``{"fp32": {threads: GMAC/s}, "int8": ...}``);
     ``host_ms[(imgsz, batch)]``: the host conversion of a batch (paid by float-input graphs);
     ``accuracy[(cfg, imgsz, stage)]``: ``{"map50", "map50_95"}`` where evaluated. Speed-ups are
     against the ``baseline`` stage's row (default ``fp32-silu``) of the same model, size, threads and batch.
+
+    ``isa`` (default :func:`edge.isa.host_isa`): the instruction sets the run had. Each row carries
+    its INT8 ``form``, ``exact_here`` (the form is exact on ``isa``; None for FP32), ``right_here``
+    (``isa`` meets the graph's label, ``edge.isa.form_isa`` unless the graph has its own) and
+    ``candidate`` (the Detector's cpu target may choose it: deployable, and FP32 or exact and right
+    here); ``pick`` is False until :func:`detector_picks` marks the chosen rows.
     """
+    from edge import isa as eisa
+
     thread_labels = thread_labels or {}
     accuracy = accuracy or {}
+    host_set = frozenset(eisa.host_isa() if isa is None else isa)
+    exact = set(eisa.exact_forms(host_set))
 
     def host(g, b):
         return float(host_ms.get((tuple(g.imgsz), b), 0.0)) if g.input_format == "float32_nchw" else 0.0
@@ -428,6 +524,17 @@ def stage_rows(measured: list[tuple[BuiltGraph, int, dict]], peaks: dict, host_m
             "file_mb": g.file_mb, "file": g.path.name, "speedup": None, "speedup_frame_to_output": None,
             "map50": None, "map50_95": None,
         }
+        form = g.form if g.precision != "fp32" else None
+        row["form"] = form
+        row["exact_here"] = None if form is None else form in exact
+        if form is None:
+            row["right_here"] = None
+        else:
+            label = g.isa if g.isa is not None else (eisa.form_isa(form) if form in eisa.INT8_FORMS else [])
+            row["right_here"] = not label or bool(host_set & set(label))  # unlabelled: any CPU (as the Detector reads it)
+        row["candidate"] = bool(g.deployable and (form is None if g.precision == "fp32" else bool(row["exact_here"] and row["right_here"])))
+        row["deployable"] = bool(g.deployable)
+        row["pick"] = False
         bt = base.get((g.cfg, tuple(g.imgsz), t, b))
         if bt is not None:
             bg, btm = bt
@@ -441,3 +548,61 @@ def stage_rows(measured: list[tuple[BuiltGraph, int, dict]], peaks: dict, host_m
     rows.sort(key=lambda r: (r["model"], -r["imgsz"][0] * r["imgsz"][1], r["batch"], r["threads"],
                              order.index(r["stage"]) if r["stage"] in order else len(order)))
     return rows
+
+
+def detector_picks(rows: list[dict], isa=None, baseline: str = BASELINE, fp32_fallback: str | None = "relu") -> list[dict]:
+    """Per model, size, threads and batch: the row the Detector's cpu target would choose, as it
+    chooses (edge.detector: the fastest of its candidates by median), and marks it ``pick``.
+
+    Candidates are the rows :func:`stage_rows` flagged ``candidate`` (the FP32 image-input graph
+    and the INT8 image-input forms exact and right on ``isa``); where no FP32 candidate was timed,
+    the ``fp32_fallback`` stage (pruned + ReLU FP32, float input) stands in for it. A row whose form
+    is not exact here is never picked, however fast. Each pick records its speed-up over the
+    ``baseline`` row, the FP32 graph it was chosen against, what pruning + ReLU (baseline / that
+    FP32 graph) and INT8 (that FP32 graph / the fastest exact INT8 form) contribute, the fastest
+    deployable INT8 row of any form (exact here or not) for comparison, and :func:`int8_ceiling`.
+    """
+    from edge import isa as eisa
+
+    host_set = frozenset(eisa.host_isa() if isa is None else isa)
+    ceiling, why = int8_ceiling(host_set)
+    groups: dict[tuple, list[dict]] = {}
+    for r in rows:
+        groups.setdefault((r["model"], tuple(r["imgsz"]), r["threads"], r["batch"]), []).append(r)
+    picks = []
+    for (model, imgsz, t, b), rs in groups.items():
+        cands = [r for r in rs if r.get("candidate")]
+        fp32 = next((r for r in cands if r["precision"] == "fp32"), None)
+        if fp32 is None and fp32_fallback:
+            fp32 = next((r for r in rs if r["stage"] == fp32_fallback), None)
+            if fp32 is not None:
+                cands = [fp32] + cands
+        if not cands:
+            continue
+        chosen = min(cands, key=lambda r: r["p50_ms"])  # ties: the first (FP32 first, then stage order)
+        chosen["pick"] = True
+        base = next((r for r in rs if r["stage"] == baseline), None)
+        int8_exact = [r for r in cands if r["precision"] != "fp32"]
+        best8 = min(int8_exact, key=lambda r: r["p50_ms"]) if int8_exact else None
+        any8 = [r for r in rs if r["precision"] != "fp32" and r.get("form") and r.get("deployable")]
+        fastest8 = min(any8, key=lambda r: r["p50_ms"]) if any8 else None
+        picks.append({
+            "model": model, "imgsz": list(imgsz), "threads": t, "threads_label": chosen.get("threads_label", str(t)), "batch": b,
+            "stage": chosen["stage"], "label": chosen["label"], "form": chosen.get("form") or "fp32", "p50_ms": chosen["p50_ms"],
+            "frame_to_output_ms": chosen["frame_to_output_ms"], "speedup": chosen.get("speedup"),
+            "speedup_frame_to_output": chosen.get("speedup_frame_to_output"),
+            "baseline_p50_ms": base["p50_ms"] if base else None,
+            "candidates": [r["stage"] for r in cands],
+            "not_exact_here": [r["stage"] for r in rs if r.get("exact_here") is False],
+            "fp32_stage": fp32["stage"] if fp32 else None, "fp32_p50_ms": fp32["p50_ms"] if fp32 else None,
+            "prune_relu_speedup": (base["p50_ms"] / fp32["p50_ms"]) if base and fp32 else None,
+            "best_int8_stage": best8["stage"] if best8 else None, "best_int8_form": best8["form"] if best8 else None,
+            "int8_speedup": (fp32["p50_ms"] / best8["p50_ms"]) if fp32 and best8 else None,
+            "fastest_int8_stage": fastest8["stage"] if fastest8 else None,
+            "fastest_int8_exact": bool(fastest8.get("exact_here")) if fastest8 else None,
+            "fastest_int8_p50_ms": fastest8["p50_ms"] if fastest8 else None,
+            "int8_ceiling": ceiling, "int8_ceiling_why": why,
+            "host_isa": sorted(host_set), "int8_kernel": eisa.int8_kernel(host_set),
+        })
+    picks.sort(key=lambda p: (p["model"], -p["imgsz"][0] * p["imgsz"][1], p["batch"], p["threads"]))
+    return picks

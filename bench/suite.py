@@ -8,10 +8,14 @@ once per run into a temporary folder (``--cache DIR`` keeps and reuses them); re
 ``bench/results/<machine-id>/`` (``--quick``: ``.../quick/``), written only at the end, each file
 atomically, so a failed or interrupted run leaves the previous results as they were.
 
+The run records the instruction sets it ran on (``host_isa``, the INT8 kernel class and the INT8
+forms exact there, :func:`bench.stages.isa_record`) and, per stage model, threads and batch, the
+graph the Detector's cpu target would pick on this CPU (:func:`bench.stages.detector_picks`).
+
 Presets: the full suite (YOLOv5m6, s and n at 1280x768; threads 1, 2, all; batch 1 and 5;
 feasibility for n, s, m6 at 640x384, 960x576, 1280x768; a 60 s daemon run) and ``--quick``
-(YOLOv5n only, batch 1, feasibility at 640x384 and 1280x768, a 10 s daemon run). Every list can be
-overridden.
+(YOLOv5n only, batch 1, feasibility at 640x384 and 1280x768, a 10 s daemon run). Both time every
+stage (all INT8 forms, U8S8 with 7-bit weights included). Every list can be overridden.
 """
 
 from __future__ import annotations
@@ -57,7 +61,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--weights", metavar="PT", help="stages from this checkpoint instead of random-weight --models")
     g.add_argument("--nc", type=int, default=7, help="classes of random-weight models (default 7)")
     g.add_argument("--imgsz", type=int, nargs=2, default=[1280, 768], metavar=("W", "H"), help="stage input size (default 1280 768)")
-    g.add_argument("--stages", help="comma list of stages (default all: fp32-silu,pruned,relu,int8-trt,int8-cpu,int8-cpu-img)")
+    from bench.stages import STAGES
+
+    g.add_argument("--stages", help=f"comma list of stages (default all: {','.join(STAGES)})")
     g.add_argument("--threads", help="comma list of onnxruntime thread counts, 'all' = every usable core (full: 1,2,all; quick: 1,all)")
     g.add_argument("--batch", help="comma list of batch sizes (full: 1,5; quick: 1)")
     g.add_argument("--prune-size", type=float, default=0.225, help="parameter fraction pruned (default 0.225)")
@@ -255,8 +261,8 @@ class _Echo:
         print(f"[{time.perf_counter() - self.t0:6.1f} s] {msg}", file=sys.stderr, flush=True)
 
 
-def run_stages(s: dict, builders: dict, peaks: dict, progress: bool, echo) -> dict:
-    from bench.stages import host_conversion_ms, random_frames, stage_rows, time_interleaved
+def run_stages(s: dict, builders: dict, peaks: dict, progress: bool, echo, isa=None) -> dict:
+    from bench.stages import detector_picks, host_conversion_ms, random_frames, stage_rows, time_interleaved
 
     measured, accuracy, host = [], {}, {}
     w, h = s["imgsz"]
@@ -280,8 +286,12 @@ def run_stages(s: dict, builders: dict, peaks: dict, progress: bool, echo) -> di
                     accuracy[(b.cfg, (w, h), st)] = evaluate_graph(g.path, g.input_format, g.channels, s, (w, h), progress)
                     echo(f"{b.cfg} {st}: mAP50 {accuracy[(b.cfg, (w, h), st)]['map50']:.4f}")
     labels = {int(k): v for k, v in s["thread_labels"].items()}
-    rows = stage_rows(measured, peaks, host, labels, accuracy)
-    return {"rows": rows, "host_conversion_ms": {f"{k[0][0]}x{k[0][1]} b{k[1]}": v for k, v in host.items()},
+    rows = stage_rows(measured, peaks, host, labels, accuracy, isa=isa)
+    picks = detector_picks(rows, isa)
+    for p in picks:
+        echo(f"{p['model']} {p['threads']} thread(s) batch {p['batch']}: the Detector would pick {p['stage']} ({p['form']}, "
+             f"{p['p50_ms']:.1f} ms, {p['speedup'] or float('nan'):.2f}x fp32-silu)")
+    return {"rows": rows, "picks": picks, "host_conversion_ms": {f"{k[0][0]}x{k[0][1]} b{k[1]}": v for k, v in host.items()},
             "prune": {b.cfg: b.prune_info for b in builders.values() if b.prune_info},
             "build_s": {b.cfg: {k: round(v, 2) for k, v in b.build_s.items()} for b in builders.values()},
             "samples_ms": {f"{g.cfg} {g.stage} t{t} b{g.batch}": tm["samples_ms"] for g, t, tm in measured},
@@ -297,9 +307,11 @@ def evaluate_graph(path, input_format: str, channels: str, s: dict, imgsz, progr
     return {"map50": r.map50, "map50_95": r.map, "images": r.n_images}
 
 
-def run_bundles(s: dict, peaks: dict, progress: bool, echo) -> list[dict]:
-    """Every graph of every --bundle at each thread count, side by side (at the graphs' static batch)."""
-    from bench.stages import BuiltGraph, random_frames, stage_rows, time_interleaved, host_conversion_ms
+def run_bundles(s: dict, peaks: dict, progress: bool, echo, isa=None) -> list[dict]:
+    """Every graph of every --bundle at each thread count, side by side (graphs of one static batch
+    and input size together; a ladder rung at its own size). Speed-ups against the bundle's own
+    FP32 graph (key ``reference``)."""
+    from bench.stages import BuiltGraph, host_conversion_ms, random_frames, stage_rows, time_interleaved
     from edge.bundle import load_bundle
 
     measured, accuracy, host = [], {}, {}
@@ -307,13 +319,21 @@ def run_bundles(s: dict, peaks: dict, progress: bool, echo) -> list[dict]:
         bundle = load_bundle(d)
         info = bundle.info
         name = f"bundle:{Path(d).name}"
-        imgsz = (info.input.width, info.input.height)
+        main = (info.input.width, info.input.height)
         graphs = {}
         for key, ge in info.graphs.items():
+            imgsz = (ge.width, ge.height) if ge.width else main  # a ladder rung has its own size
+            form = ge.form if ge.form not in (None, "fp32") else None
+            if form == "trt_s8s8":
+                form = "s8s8"  # how the CPU runs it (bench.stages.STAGE_FORMS)
+            elif form is None and ge.precision == "int8":
+                form = "s8s8" if ge.target == "tensorrt" else "u8s8"  # schema-1 bundles: the cpu graph is U8S8
             graphs[key] = BuiltGraph(key, name, imgsz, ge.batch, bundle.path(ge), ge.precision, ge.input_format, ge.channels,
-                                     info.model.params, info.model.gmacs, info.model.act, f"{key} ({ge.target}, {ge.precision}, {ge.input_format})")
-        for nb in sorted({g.batch for g in graphs.values()}):  # graphs of one static batch side by side
-            group = {k: g for k, g in graphs.items() if g.batch == nb}
+                                     info.model.params, info.model.gmacs, info.model.act,
+                                     f"{key} ({ge.target}, {ge.precision}, {ge.input_format})", form=form,
+                                     deployable=ge.target in ("cpu", "reference"), isa=list(ge.isa) if ge.isa else [])
+        for nb, imgsz in sorted({(g.batch, g.imgsz) for g in graphs.values()}):
+            group = {k: g for k, g in graphs.items() if (g.batch, g.imgsz) == (nb, imgsz)}
             frames = random_frames(nb, *imgsz, seed=s["seed"])
             host[(imgsz, nb)] = host_conversion_ms(frames)
             for t in s["threads"]:
@@ -322,10 +342,10 @@ def run_bundles(s: dict, peaks: dict, progress: bool, echo) -> list[dict]:
                 measured += [(g, t, tm[k]) for k, g in group.items()]
         if s["data"]:
             for k, g in graphs.items():
-                accuracy[(name, imgsz, k)] = evaluate_graph(g.path, g.input_format, g.channels, s, imgsz, progress)
+                accuracy[(name, g.imgsz, k)] = evaluate_graph(g.path, g.input_format, g.channels, s, g.imgsz, progress)
         echo(f"{name}: {len(graphs)} graphs timed")
     labels = {int(k): v for k, v in s["thread_labels"].items()}
-    return stage_rows(measured, peaks, host, labels, accuracy, baseline="fp32")  # against the bundle's own FP32 graph
+    return stage_rows(measured, peaks, host, labels, accuracy, baseline="reference", isa=isa)
 
 
 def _default_out(s: dict, mid: str) -> Path:
@@ -400,12 +420,19 @@ def run(args) -> int:
         tmp = tempfile.TemporaryDirectory(prefix="edge-bench-")
         work = Path(tmp.name)
     notes = []
+    from bench.stages import isa_record
+    from edge.isa import host_isa
+
+    isa = host_isa()  # what the Detector would go by here (EARLAP_ISA overrides it; recorded)
     results: dict = {
         "schema": "earlap-bench", "version": 1, "created_utc": datetime.now(timezone.utc).isoformat(timespec="seconds"),
         "command": _command_line(),
         "mode": s["mode"], "machine": {**info, "machine_id": mid}, "thread_labels": s["thread_labels"],
+        **isa_record(),  # host_isa, int8_kernel, exact_forms, isa_text, isa_override
         "settings": {k: v for k, v in s.items() if k not in ("thread_labels",)},
     }
+    echo(f"instruction sets: {results['isa_text']}" + (f" (EARLAP_ISA={results['isa_override']}; timings are this CPU's)"
+                                                      if results["isa_override"] else ""))
     try:
         from bench.stages import GraphBuilder
 
@@ -432,9 +459,12 @@ def run(args) -> int:
             peaks = measure_peaks(s["threads"], runs=7 if s["mode"] == "full" else 5, seed=s["seed"], log=echo)
             results["peaks"] = peaks
         if "stages" in s["parts"]:
-            results["stages"] = run_stages(s, builders, peaks, progress, echo)
+            results["stages"] = run_stages(s, builders, peaks, progress, echo, isa)
         if s["bundles"]:
-            results["bundles"] = run_bundles(s, peaks, progress, echo)
+            from bench.stages import detector_picks
+
+            results["bundles"] = run_bundles(s, peaks, progress, echo, isa)
+            results["bundle_picks"] = detector_picks(results["bundles"], isa, baseline="reference", fp32_fallback=None)
         if "hotpath" in s["parts"]:
             from bench.hotpath import run_hotpath
 

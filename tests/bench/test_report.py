@@ -67,7 +67,7 @@ def test_stage_rows_arithmetic(tmp_path):
     assert by[(1, 1, "fp32-silu")]["speedup"] == pytest.approx(1.0)
     table = report.stage_table(rows, accuracy=True)
     lines = table.splitlines()
-    assert len(lines) == 2 + 5 and lines[0].count("|") == 18
+    assert len(lines) == 2 + 5 and lines[0].count("|") == 21
     assert "| 4.00x |" in lines[4] and "0.5000" in lines[4]
 
 
@@ -317,7 +317,10 @@ def test_settings_presets_and_overrides():
     assert q["mode"] == "quick" and q["models"] == ["yolov5n"] and q["batch"] == [1] and q["threads"] == [1, 2]
     f = settings_from(_args("--batch", "1,5", "--threads", "2", "--parts", "stages"), 4)
     assert f["mode"] == "full" and f["models"][0] == "yolov5m6" and f["batch"] == [1, 5] and f["threads"] == [2]
-    assert f["parts"] == ["stages"] and len(f["stages"]) == 6
+    from bench.stages import STAGES
+
+    assert f["parts"] == ["stages"] and f["stages"] == list(STAGES)
+    assert "int8-cpu-rr-img" in q["stages"]  # the quick look exercises the form exact on CPUs without VNNI
 
 
 @pytest.mark.parametrize("argv,match", [
