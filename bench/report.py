@@ -119,12 +119,13 @@ def picks_table(picks: list[dict]) -> str:
         if fastest:
             fastest = f"{fastest} ({fmt(p.get('fastest_int8_p50_ms'))} ms{'' if p.get('fastest_int8_exact') else ', not exact here'})"
         body.append([p["model"], _size(p["imgsz"]), p.get("threads_label", p["threads"]), p["batch"], f"**{p['stage']}**", p.get("form"),
-                     fmt(p["p50_ms"]), fmt(p.get("baseline_p50_ms")), _x(p.get("speedup")), _x(p.get("speedup_frame_to_output")),
+                     fmt(p["p50_ms"]), fmt(p.get("baseline_p50_ms")), _x(p.get("speedup")), _x(p.get("speedup_paired")),
+                     _x(p.get("speedup_frame_to_output")),
                      _x(p.get("prune_relu_speedup")), f"{_x(p.get('int8_speedup'))} ({p.get('best_int8_form') or '-'})",
                      _x(p.get("int8_ceiling")), fastest or "-", ", ".join(p.get("not_exact_here") or []) or "-"])
     return md_table(["model", "input", "threads", "batch", "Detector pick", "form", "p50 ms", "FP32 SiLU p50 ms", "speed-up",
-                     "speed-up frame to output", "pruning + ReLU (FP32)", "INT8 over FP32 (best exact form)", "INT8 ceiling per MAC",
-                     "fastest INT8 of any form", "timed, not exact here"], body, "llrrllrrrrrrrll")
+                     "speed-up, median of rounds", "speed-up frame to output", "pruning + ReLU (FP32)", "INT8 over FP32 (best exact form)", "INT8 ceiling per MAC",
+                     "fastest INT8 of any form", "timed, not exact here"], body, "llrrllrrrrrrrrll")
 
 
 def isa_line(results: dict) -> str | None:
@@ -245,8 +246,9 @@ def pick_sentence(p: dict, results: dict | None = None) -> str:
     s = (f"{p['model']} {_size(p['imgsz'])}, {p.get('threads_label', p['threads'])} threads, batch {p['batch']}, on {isa} "
          f"(INT8 kernel `{p.get('int8_kernel')}`): the Detector would pick **{p['stage']}** ({p.get('form')}), ")
     if p.get("speedup"):
+        paired = f"median of per-round ratios {_x(p['speedup_paired'])}; " if p.get("speedup_paired") else ""
         s += (f"**{p['speedup']:.2f}x** faster than the FP32 SiLU graph ({p['p50_ms']:.1f} vs {fmt(p.get('baseline_p50_ms'))} ms; "
-              f"frame to output {_x(p.get('speedup_frame_to_output'))})")
+              f"{paired}frame to output {_x(p.get('speedup_frame_to_output'))})")
     else:
         s += f"{p['p50_ms']:.1f} ms"
     parts = []
@@ -301,7 +303,9 @@ def render_markdown(results: dict) -> str:
                   "Per model, threads and batch: the fastest of the pruned + ReLU FP32 image-input graph and the INT8 image-input "
                   "forms that are exact on this CPU's instruction sets (as `edge.detector`'s cpu target chooses; a form that may "
                   "saturate here is timed above but never picked). 'pruning + ReLU' = FP32 SiLU / that FP32 graph; 'INT8 over "
-                  "FP32' = that FP32 graph / the fastest exact INT8 form; the ceiling is what INT8 itself can give per "
+                  "FP32' = that FP32 graph / the fastest exact INT8 form (both ratios of p50s); 'median of rounds' = the median "
+                  "over the interleaved rounds of FP32 SiLU's time / the pick's in the same round, which load that changes "
+                  "from round to round does not move; the ceiling is what INT8 itself can give per "
                   "multiply-accumulate on this kernel class (without VNNI an int8 MAC costs three AVX2/AVX-512 instructions per "
                   "32/64 lanes where VNNI needs one: 4/3), memory traffic not counted.", "",
                   picks_table(st["picks"]), ""]

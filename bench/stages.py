@@ -68,7 +68,7 @@ from calib.errors import UserError
 log = logging.getLogger(__name__)
 
 __all__ = ["STAGES", "STAGE_LABELS", "STAGE_FORMS", "DEPLOYABLE", "FP32_DEPLOYABLE", "BuiltGraph", "GraphBuilder",
-           "time_interleaved", "host_conversion_ms", "stage_rows", "detector_picks", "int8_ceiling", "isa_record",
+           "time_interleaved", "host_conversion_ms", "stage_rows", "paired_ratio", "detector_picks", "int8_ceiling", "isa_record",
            "random_frames", "session", "BASELINE"]
 
 #: stage key -> (label, model, precision, target, image input)
@@ -477,6 +477,17 @@ def int8_ceiling(isa) -> tuple[float | None, str]:
     return None, "no instruction-level ceiling stated for this CPU"
 
 
+def paired_ratio(num_ms, den_ms) -> float | None:
+    """Median over rounds of ``num[i] / den[i]``: a speed-up from interleaved samples (round i of
+    both graphs ran back to back, so load that changes from round to round cancels). None unless
+    both have the same number of positive samples."""
+    from bench.stats import percentile
+
+    if not num_ms or not den_ms or len(num_ms) != len(den_ms) or min(min(num_ms), min(den_ms)) <= 0:
+        return None
+    return percentile([a / b for a, b in zip(num_ms, den_ms)], 50)
+
+
 def stage_rows(measured: list[tuple[BuiltGraph, int, dict]], peaks: dict, host_ms: dict, thread_labels: dict | None = None,
                accuracy: dict | None = None, baseline: str = BASELINE, isa=None) -> list[dict]:
     """Table rows from ``(graph, threads, timing)`` triples (timing: a :func:`time_interleaved` entry).
@@ -490,7 +501,8 @@ def stage_rows(measured: list[tuple[BuiltGraph, int, dict]], peaks: dict, host_m
     its INT8 ``form``, ``exact_here`` (the form is exact on ``isa``; None for FP32), ``right_here``
     (``isa`` meets the graph's label, ``edge.isa.form_isa`` unless the graph has its own) and
     ``candidate`` (the Detector's cpu target may choose it: deployable, and FP32 or exact and right
-    here); ``pick`` is False until :func:`detector_picks` marks the chosen rows.
+    here); ``pick`` is False until :func:`detector_picks` marks the chosen rows. ``speedup_paired``:
+    :func:`paired_ratio` of the baseline's samples and the row's (rounds of one interleaved timing).
     """
     from edge import isa as eisa
 
@@ -535,11 +547,13 @@ def stage_rows(measured: list[tuple[BuiltGraph, int, dict]], peaks: dict, host_m
         row["candidate"] = bool(g.deployable and (form is None if g.precision == "fp32" else bool(row["exact_here"] and row["right_here"])))
         row["deployable"] = bool(g.deployable)
         row["pick"] = False
+        row["speedup_paired"] = None
         bt = base.get((g.cfg, tuple(g.imgsz), t, b))
         if bt is not None:
             bg, btm = bt
             row["speedup"] = float(btm["p50"]) / p50
             row["speedup_frame_to_output"] = (float(btm["p50"]) + host(bg, b)) / (p50 + h)
+            row["speedup_paired"] = paired_ratio(btm.get("samples_ms"), tm.get("samples_ms"))
         acc = accuracy.get((g.cfg, tuple(g.imgsz), g.stage))
         if acc:
             row["map50"], row["map50_95"] = acc.get("map50"), acc.get("map50_95")
@@ -590,7 +604,7 @@ def detector_picks(rows: list[dict], isa=None, baseline: str = BASELINE, fp32_fa
             "model": model, "imgsz": list(imgsz), "threads": t, "threads_label": chosen.get("threads_label", str(t)), "batch": b,
             "stage": chosen["stage"], "label": chosen["label"], "form": chosen.get("form") or "fp32", "p50_ms": chosen["p50_ms"],
             "frame_to_output_ms": chosen["frame_to_output_ms"], "speedup": chosen.get("speedup"),
-            "speedup_frame_to_output": chosen.get("speedup_frame_to_output"),
+            "speedup_frame_to_output": chosen.get("speedup_frame_to_output"), "speedup_paired": chosen.get("speedup_paired"),
             "baseline_p50_ms": base["p50_ms"] if base else None,
             "candidates": [r["stage"] for r in cands],
             "not_exact_here": [r["stage"] for r in rs if r.get("exact_here") is False],

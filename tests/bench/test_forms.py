@@ -129,6 +129,23 @@ def test_bundle_graph_labels(tmp_path):
     assert pk["stage"] == "cpu_u8s8_rr" and pk["speedup"] == pytest.approx(2.0)
 
 
+def test_paired_speedup_cancels_load_from_round_to_round(tmp_path):
+    from bench.stages import paired_ratio
+
+    # round 2 ran under load: both graphs 3x slower; per round the ratio is always 2
+    base = [100.0, 300.0, 100.0, 100.0]
+    fast = [50.0, 150.0, 50.0, 50.0]
+    assert paired_ratio(base, fast) == pytest.approx(2.0)
+    assert paired_ratio(base, fast[:3]) is None and paired_ratio([], []) is None and paired_ratio(base, [0.0] * 4) is None
+    g0, g1 = _graph(tmp_path, "fp32-silu"), _graph(tmp_path, "int8-cpu-rr-img")
+    t0, t1 = _t(100.0), _t(50.0)
+    t0["samples_ms"], t1["samples_ms"] = [100.0, 400.0, 110.0], [50.0, 100.0, 60.0]
+    rows = stage_rows([(g0, 2, t0), (g1, 2, t1)], {}, {}, {}, {}, isa=AVX2)
+    assert rows[1]["speedup_paired"] == pytest.approx(2.0) and rows[0]["speedup_paired"] == pytest.approx(1.0)
+    (p,) = detector_picks(rows, AVX2)
+    assert p["speedup_paired"] == pytest.approx(2.0)
+
+
 def test_int8_ceiling():
     assert int8_ceiling(AVX2)[0] == pytest.approx(4 / 3)
     assert int8_ceiling({"x86_64", "avx2", "avx512"})[0] == pytest.approx(4 / 3)  # AVX-512 without VNNI: the same ratio
@@ -180,7 +197,7 @@ def test_tables_show_forms_exactness_and_pick(tmp_path):
     line = next(ln for ln in table.splitlines() if ln.startswith("| pruned + ReLU, INT8 cpu form U8S8, uint8 image input"))
     assert "| u8s8 | no |  |" in line
     assert "## What the Detector would pick here" in md and "| **int8-cpu-rr-img** | u8s8_rr |" in md
-    assert "the Detector would pick **int8-cpu-rr-img** (u8s8_rr), **1.94x** faster" in md
+    assert "the Detector would pick **int8-cpu-rr-img** (u8s8_rr), **1.94x** faster" in md and "median of per-round ratios 1.94x" in md
     assert "ceiling of 1.33x per MAC" in md and "not exact on this CPU" in md
     sec = report.readme_section(res, tmp_path / "bench" / "results" / "x", tmp_path)
     assert "INT8 forms exact here: u8s8_rr, u8u8" in sec and "| **int8-cpu-rr-img** |" in sec and "exact here" in sec
