@@ -138,10 +138,11 @@ def random_frames(n: int, w: int, h: int, seed: int = 0) -> np.ndarray:
 
 
 def session(path, threads: int):
-    """An onnxruntime CPU session as the daemon opens one (spinning off)."""
+    """An onnxruntime CPU session as the daemon opens one (``ort_session``: the robot's session
+    options, spinning off; setting it again here only made onnxruntime warn for every session)."""
     from export.onnx_export import ort_session
 
-    return ort_session(path, threads=int(threads), options={"session.intra_op.allow_spinning": "0"})
+    return ort_session(path, threads=int(threads))
 
 
 class GraphBuilder:
