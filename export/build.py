@@ -579,6 +579,7 @@ def build(args) -> Path:
         provenance = {
             "source": {"path": str(args.weights), "sha256": source_sha, "act": original_act},
             "command": "edge-export build " + " ".join(sys.argv[2:] if len(sys.argv) > 2 else []),
+            "data": str(Path(args.data).resolve()) if args.data else None,
             "pruning": prune_info,
             "relu": {"swapped_modules": n_swapped} if args.relu else None,
             "finetune": {"epochs": args.epochs, "batch": args.batch, "crop": args.crop, "lr0": args.lr0, "seed": args.seed} if args.epochs else None,

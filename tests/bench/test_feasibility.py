@@ -3,6 +3,7 @@ rate/gap series, on small hand-computed inputs."""
 
 import math
 
+import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -27,7 +28,8 @@ def batch_lat(n, ms):
 def test_round_robin_feasible_hand_computed():
     rows = feasibility_rows([{"model": "m", "imgsz": (640, 384), "gmacs": 2.0, "latency": {1: lat([25, 30, 28])}}])
     (r,) = rows
-    busy = 5 * (0.030 + 0.001)  # worst, not median
+    # p95 of (25, 28, 30) ms by linear interpolation: rank 0.95 x 2 = 1.9 -> 28 + 0.9 x 2 = 29.8 ms (not the median)
+    busy = 5 * (0.0298 + 0.001)
     assert r["plan"] == "round_robin" and r["feasible"] is True
     assert r["busy_ms"] == pytest.approx(1e3 * busy)
     assert r["budget_ms"] == pytest.approx(1e3 * BUDGET)
@@ -39,7 +41,7 @@ def test_round_robin_feasible_hand_computed():
 def test_infeasible_and_advice():
     (r,) = feasibility_rows([{"model": "m", "imgsz": (1280, 768), "gmacs": 40.0, "latency": {1: lat([40, 41])}}])
     assert r["feasible"] is False
-    assert r["busy_ms"] == pytest.approx(5 * 42.0)
+    assert r["busy_ms"] == pytest.approx(5 * (40.95 + 1.0))  # p95 of (40, 41) = 40.95
     assert r["max_rate_hz"] < 5.0
     assert any("fewer cameras" in a for a in r["advice"])
 
@@ -49,9 +51,9 @@ def test_batch_plan_chosen_when_it_has_more_slack():
          "latency": {1: lat([33, 34]), 5: batch_lat(5, [118, 120])}}
     (r,) = feasibility_rows([m])
     rr, bt = r["options"]["round_robin"], r["options"]["batch"]
-    assert rr["busy_ms"] == pytest.approx(5 * 35.0) and rr["feasible"] is True
-    assert bt["busy_ms"] == pytest.approx(120.0 + 5 * 1.0) and bt["feasible"] is True
-    assert r["plan"] == "batch" and r["busy_ms"] == pytest.approx(125.0)
+    assert rr["busy_ms"] == pytest.approx(5 * (33.95 + 1.0)) and rr["feasible"] is True  # p95 of (33, 34)
+    assert bt["busy_ms"] == pytest.approx(119.9 + 5 * 1.0) and bt["feasible"] is True  # p95 of (118, 120)
+    assert r["plan"] == "batch" and r["busy_ms"] == pytest.approx(124.9)
 
 
 def test_extra_overhead_and_rate_config():
@@ -68,7 +70,7 @@ def test_extra_overhead_and_rate_config():
 @given(st.lists(st.floats(min_value=1.0, max_value=200.0), min_size=1, max_size=8), st.integers(1, 8))
 def test_feasible_flag_equals_the_formula(samples_ms, n):
     (r,) = feasibility_rows([{"model": "m", "imgsz": (640, 384), "gmacs": 1.0, "latency": {1: lat(samples_ms)}}], n_cameras=n)
-    busy = n * (max(samples_ms) / 1e3 + 0.001)
+    busy = n * (float(np.percentile(samples_ms, 95)) / 1e3 + 0.001)
     assert r["feasible"] == (busy <= BUDGET)
 
 

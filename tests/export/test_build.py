@@ -68,7 +68,10 @@ def test_tiny_bundle_graphs_lint_and_verify(tiny_bundle, capsys):
     capsys.readouterr()
     assert main(["verify", str(tiny_bundle)]) == 0
     out = capsys.readouterr().out
-    assert "sha256 ok" in out and "verify: ok" in out and out.count("runs, output") == 7
+    assert "sha256 ok" in out and "verify: ok" in out and out.count(": runs on 4 frame(s)") == 7
+    # each graph against its rung's fp32 graph (the 1-epoch tiny model is barely confident: the matching
+    # itself is tested on the demo bundle's real detections in tests/export/test_verify.py)
+    assert out.count(" vs reference:") == 3 and out.count(" vs reference_160x96:") == 2
 
 
 def test_fp32_graph_is_the_final_model(tiny_bundle):

@@ -100,14 +100,56 @@ def test_fp32_layers_are_not_quantized(core):
     assert "model.0 (first conv)" in names and sum("Detect output conv" in s for s in names) == 3
 
 
+def _logit(p):
+    p = np.clip(p.astype(np.float64), 1e-7, 1 - 1e-7)
+    return np.log(p / (1 - p))
+
+
+def _tracks(y, ref):
+    """Correlation of the objectness logits over every row, and the boxes' relative error on the
+    100 most confident rows: what an INT8 graph must keep of its FP32 graph. An all-zero output
+    has no correlation at all (constant), a shuffled one a low one, a wrong scale a large box error."""
+    a, b = _logit(y[0, :, 4]), _logit(ref[0, :, 4])
+    corr = float(np.corrcoef(a, b)[0, 1]) if a.std() > 0 else 0.0
+    top = np.argsort(-ref[0, :, 4])[:100]
+    box = float(np.median(np.abs(y[0, top, :4] - ref[0, top, :4]) / np.maximum(np.abs(ref[0, top, :4]), 1.0)))
+    return corr, box
+
+
 def test_int8_outputs_track_fp32(core):
     p, cache, frames = core
-    ref = ort_session(p).run(None, {"images": to_graph_input(frames[:1], "float32_nchw", "rgb")})[0]
-    for target in qz.TARGETS:
-        q = qz.quantize_core(p, None, target, cache, qz.Precision())
-        y = ort_session(q.SerializeToString()).run(None, {"images": to_graph_input(frames[:1], "float32_nchw", "rgb")})[0]
+    x = to_graph_input(frames[:1], "float32_nchw", "rgb")
+    ref = ort_session(p).run(None, {"images": x})[0]
+    for target, form in [("tensorrt", "u8s8"), ("cpu", "u8s8_rr"), ("cpu", "u8u8"), ("cpu", "u8s8")]:
+        q = qz.quantize_core(p, None, target, cache, qz.Precision(), form=form)
+        # run as the Q/DQ reference (float arithmetic): what a CPU on which the form is exact computes
+        y = ort_session(q.SerializeToString(), optimization="disable").run(None, {"images": x})[0]
         assert y.shape == ref.shape
-        assert np.abs(y[..., 4] - ref[..., 4]).mean() < 0.05, target
+        corr, box = _tracks(y, ref)
+        assert corr > 0.9 and box < 0.05, (target, form, corr, box)
+    # the same measures reject broken outputs
+    assert _tracks(np.zeros_like(ref), ref)[0] == 0.0
+    assert _tracks(ref[:, ::-1].copy(), ref)[0] < 0.5
+    scaled = ref.copy()
+    scaled[..., :4] *= 1.1
+    assert _tracks(scaled, ref)[1] > 0.05
+
+
+def test_cpu_forms_quantize_the_weights_they_say(core):
+    p, cache, _ = core
+    for form, dtype, lim in [("u8s8", np.int8, 127), ("u8s8_rr", np.int8, 64), ("u8u8", np.uint8, 255), ("s8s8", np.int8, 127)]:
+        q = qz.quantize_core(p, None, "cpu", cache, qz.Precision(), form=form)
+        init = _inits(q)
+        producer = {o: n for n in q.graph.node for o in n.output}
+        weights = [init[producer[n.input[1]].input[0]] for n in q.graph.node
+                   if n.op_type == "Conv" and n.input[1] in producer and producer[n.input[1]].input[0] in init]
+        assert weights and all(w.dtype == dtype for w in weights), form
+        top = max(int(np.abs(w.astype(np.int64) - (0 if dtype == np.int8 else 0)).max()) for w in weights)
+        assert top <= lim and (form != "u8s8_rr" or top == 64), (form, top)
+        acts = [init[n.input[2]].dtype for n in q.graph.node if n.op_type == "QuantizeLinear"]
+        assert set(acts) == ({np.dtype(np.int8)} if form == "s8s8" else {np.dtype(np.uint8)}), form
+    with pytest.raises(ValueError, match="u7s7"):
+        qz.target_settings("cpu", True, "u7s7")
 
 
 # ---- calibration images ----------------------------------------------------------------------------
