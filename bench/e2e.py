@@ -71,9 +71,13 @@ def make_bundle(graph, model, root: Path, thresholds: float = 0.25) -> Path:
     if tmp.exists():
         shutil.rmtree(tmp)
     tmp.mkdir(parents=True)
+    from bench.stages import STAGE_FORMS
+    from edge.isa import form_isa
+
     shutil.copyfile(graph.path, tmp / xb.GRAPH_FILES["cpu"])
-    entry = xb.graph_entry(tmp, "cpu", input_format=graph.input_format, channels=graph.channels,
-                           quantization={"form": "U8S8", "note": "edge-bench: random weights, latency only"})
+    form = STAGE_FORMS.get(graph.stage, "u8s8")
+    entry = xb.graph_entry(tmp, "cpu", input_format=graph.input_format, channels=graph.channels, form=form,
+                           isa=form_isa(form), quantization={"form": form, "note": "edge-bench: random weights, latency only"})
     entry["batch"] = int(graph.batch)
     info = xb.model_info(model, graph.params, graph.gmacs)
     names = [a.name for a in ARTIFACTS][: info["nc"]]
@@ -315,19 +319,22 @@ def measure_feasibility(builders: dict, sizes: list[tuple[int, int]], work: Path
     ``{"rows": feasibility_rows(...), "measured": [...], "conversion_ms": ...}``."""
     from tqdm import tqdm
 
+    from bench.stages import host_int8_stage
+
     conv = conversion_ms()
     measured = []
+    stage = host_int8_stage()  # what the Detector runs on this CPU (U8S8 only where it is exact)
     combos = [(cfg, s) for cfg in builders for s in sizes]
     for cfg, (w, h) in tqdm(combos, desc="feasibility", disable=not progress, leave=False):
         b = builders[cfg]
-        g1 = b.graph("int8-cpu-img", (w, h), 1)
-        b1 = builder_bundle(b, g1, work / f"bundle-{b.tag}-{w}x{h}-b1")
+        g1 = b.graph(stage, (w, h), 1)
+        b1 = builder_bundle(b, g1, work / f"bundle-{b.tag}-{stage}-{w}x{h}-b1")
         bn = None
         if (w, h) in {tuple(z) for z in batch_n_sizes} and n_cameras > 1:
-            gn = b.graph("int8-cpu-img", (w, h), n_cameras)
-            bn = builder_bundle(b, gn, work / f"bundle-{b.tag}-{w}x{h}-b{n_cameras}")
+            gn = b.graph(stage, (w, h), n_cameras)
+            bn = builder_bundle(b, gn, work / f"bundle-{b.tag}-{stage}-{w}x{h}-b{n_cameras}")
         lat = measure_plan_latency(b1, bn, n_cameras, threads=threads, runs=runs)
-        measured.append({"model": b.cfg, "imgsz": (w, h), "gmacs": g1.gmacs, "latency": lat})
+        measured.append({"model": b.cfg, "imgsz": (w, h), "gmacs": g1.gmacs, "latency": lat, "stage": stage})
         echo(f"feasibility {b.cfg} {w}x{h}: batch 1 median {1e3 * lat[1].median:.1f} ms, worst {1e3 * lat[1].worst:.1f} ms"
              + (f"; batch {n_cameras} median {1e3 * lat[n_cameras].median:.1f} ms" if n_cameras in lat else ""))
     rows = feasibility_rows(measured, n_cameras, extra_overhead_ms=conv)

@@ -97,6 +97,14 @@ FP32_DEPLOYABLE = "relu-img"
 DEPLOYABLE = (FP32_DEPLOYABLE, "int8-cpu-img", "int8-cpu-rr-img", "int8-cpu-u8u8-img", "int8-cpu-s8s8-img")
 
 
+def host_int8_stage(isa=None) -> str:
+    """The INT8 image-input stage a deployment runs on a CPU with ``isa`` (default: this one): U8S8
+    where it is exact (VNNI, AMX, ARM64), else the 7-bit-weight form (the bundles' default pair)."""
+    from edge.isa import exact_forms, host_isa
+
+    return "int8-cpu-img" if "u8s8" in exact_forms(host_isa() if isa is None else isa) else "int8-cpu-rr-img"
+
+
 @dataclass
 class BuiltGraph:
     """One ONNX graph on disk and what the tables need to know about it."""

@@ -529,9 +529,11 @@ def run_e2e(s: dict, builder, feas: dict | None, work: Path, progress: bool, ech
             cfg, imgsz = pick["model"], tuple(pick["imgsz"])
         else:
             cfg, imgsz = s["feasibility_models"][0], s["imgsz"]
+        from bench.stages import host_int8_stage
+
         b = builder(cfg)
-        g = b.graph("int8-cpu-img", imgsz, 1)
-        bundle = builder_bundle(b, g, work / f"e2e-bundle-{b.tag}-{imgsz[0]}x{imgsz[1]}")
+        g = b.graph(host_int8_stage(), imgsz, 1)
+        bundle = builder_bundle(b, g, work / f"e2e-bundle-{b.tag}-{g.stage}-{imgsz[0]}x{imgsz[1]}")
         random_weights = True
         notes.append(f"e2e: no demo bundle (edge/bundles/demo) yet; the daemon ran a random-weight {cfg} {imgsz[0]}x{imgsz[1]} "
                      "INT8 image-input bundle (no detection passes f1: rates, gaps and CPU shares only)")

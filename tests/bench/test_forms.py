@@ -251,3 +251,11 @@ def test_graph_builder_builds_each_form_with_exports_functions(tmp_path, monkeyp
     g = b.graph("relu-img", (320, 192))
     assert calls == [("img", False)] and g.precision == "fp32" and g.form is None and g.deployable
     assert b.graph("int8-cpu", (320, 192)).path.name.endswith("-q-cpu.onnx")
+
+
+def test_feasibility_and_e2e_run_the_form_the_detector_would():
+    from bench.stages import host_int8_stage
+
+    assert host_int8_stage({"x86_64", "avx2"}) == "int8-cpu-rr-img"  # U8S8 may saturate without VNNI
+    assert host_int8_stage({"x86_64", "avx2", "avx512", "avx512_vnni"}) == "int8-cpu-img"
+    assert host_int8_stage({"arm64"}) == "int8-cpu-img"
