@@ -51,8 +51,9 @@ KERNELS = (
 )
 
 
-def conv_graph(kernel: Kernel, precision: str, seed: int = 0) -> bytes:
-    """A one-node ONNX graph (serialized) for ``kernel``: fp32 ``Conv`` or U8S8 ``QLinearConv``."""
+def conv_graph(kernel: Kernel, precision: str, seed: int = 0, w_max: int = 127) -> bytes:
+    """A one-node ONNX graph (serialized) for ``kernel``: fp32 ``Conv`` or U8S8 ``QLinearConv``
+    with int8 weights in [-w_max, w_max] (64: the 7-bit weights of the ``u8s8_rr`` form)."""
     import onnx
     from onnx import TensorProto, helper, numpy_helper
 
@@ -67,7 +68,9 @@ def conv_graph(kernel: Kernel, precision: str, seed: int = 0) -> bytes:
         node = helper.make_node("Conv", ["x", "w", "b"], ["y"], **attrs)
         x_t, y_t = TensorProto.FLOAT, TensorProto.FLOAT
     elif precision == "int8":
-        w = rng.integers(-127, 128, (kn.cout, kn.cin, kn.k, kn.k), dtype=np.int8)
+        if not 1 <= w_max <= 127:
+            raise ValueError(f"w_max must be within 1..127, got {w_max}")
+        w = rng.integers(-w_max, w_max + 1, (kn.cout, kn.cin, kn.k, kn.k), dtype=np.int8)
         inits = [
             numpy_helper.from_array(np.array(1 / 255.0, np.float32), "x_scale"),
             numpy_helper.from_array(np.array(0, np.uint8), "x_zp"),

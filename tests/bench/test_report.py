@@ -284,6 +284,36 @@ def test_peak_kernels_compute_a_real_convolution():
         conv_graph(k, "fp16")
 
 
+def test_7bit_weights_compute_full_range_activations_exactly_on_any_cpu():
+    """The kernel test of the form a CPU without VNNI runs (u8s8_rr): with weights in [-64, 64] a
+    VPMADDUBSW pair is at most 255 x 64 x 2 = 32,640 <= 32,767, so full-range uint8 activations
+    (0..255, which saturate 8-bit weights there) give the exact int32 sum on every kernel, and the
+    output is the float64 reference up to the requantization rounding (1 step)."""
+    import onnx
+    import onnxruntime as ort
+    from onnx import numpy_helper
+
+    from bench.peaks import Kernel, conv_graph
+
+    k = Kernel("wide", 32, 8, 3, 6, 7)  # 288-term dot products: many pairs near the int16 limit
+    data = conv_graph(k, "int8", seed=2, w_max=64)
+    w = numpy_helper.to_array(next(t for t in onnx.load_from_string(data).graph.initializer if t.name == "w"))
+    assert np.abs(w.astype(np.int64)).max() == 64
+    sess = ort.InferenceSession(data, providers=["CPUExecutionProvider"])
+    rng = np.random.default_rng(4)
+    for x in (np.full((1, 32, 6, 7), 255, np.uint8), rng.integers(200, 256, (1, 32, 6, 7), dtype=np.uint8)):
+        y = sess.run(None, {"x": x})[0].astype(np.int64)
+        xp = np.pad(x.astype(np.float64), ((0, 0), (0, 0), (1, 1), (1, 1)))
+        acc = np.zeros((1, 8, 6, 7))
+        for i in range(3):
+            for j in range(3):
+                acc += np.einsum("mc,nchw->nmhw", w[:, :, i, j].astype(np.float64), xp[:, :, i:i + 6, j:j + 7])
+        ref = np.clip(np.round(acc * (1 / 255.0) * 1e-3 / 0.05) + 128, 0, 255)
+        assert np.abs(y - ref).max() <= 1
+    with pytest.raises(ValueError):
+        conv_graph(k, "int8", w_max=200)
+
+
 # ---------------------------------------------------------------------------------------------- the command's checks
 
 
