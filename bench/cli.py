@@ -4,7 +4,8 @@ from calib._cli import dispatch
 
 COMMANDS = {
     "run": ("bench.suite", "run the benchmark suite and write tables, JSON and plots"),
-    "readme": ("bench.report", "rewrite the README benchmark block from the latest results.json"),
+    "readme": ("bench.report", "rewrite the README's generated blocks (benchmarks, the demo bundle's ladder, demo runs)"),
+    "demo": ("bench.demo", "run the daemon demo (as make demo) and keep its summary as this machine's demo.json"),
 }
 
 

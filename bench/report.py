@@ -594,15 +594,27 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args) -> int:
+    """Rewrite the README's generated blocks: the benchmarks (from --results, default this machine's
+    results; left as they are when this machine has none and no --results is given), the demo
+    bundle's ladder and every machine's demo run (bench.blocks)."""
+    from bench.blocks import readme_blocks, update_blocks
+
+    readme = Path(args.readme) if args.readme else Path(__file__).resolve().parents[1] / "README.md"
     res_dir = Path(args.results) if args.results else default_results_dir()
     rj = res_dir / "results.json"
-    if not rj.is_file():
+    if rj.is_file():
+        try:
+            results = json.loads(rj.read_text())
+        except (OSError, json.JSONDecodeError) as exc:
+            raise UserError(f"{rj}: not readable JSON ({exc}); rerun 'edge-bench run'") from None
+        update_readme(readme, readme_section(results, res_dir, readme.parent))
+        print(f"updated the bench block of {readme} from {rj}")
+    elif args.results:
         raise UserError(f"--results {res_dir}: no results.json there; run 'edge-bench run' first (or give another folder)")
-    try:
-        results = json.loads(rj.read_text())
-    except (OSError, json.JSONDecodeError) as exc:
-        raise UserError(f"{rj}: not readable JSON ({exc}); rerun 'edge-bench run'") from None
-    readme = Path(args.readme) if args.readme else Path(__file__).resolve().parents[1] / "README.md"
-    update_readme(readme, readme_section(results, res_dir, readme.parent))
-    print(f"updated the bench block of {readme} from {rj}")
+    else:
+        print(f"no benchmark results for this machine ({res_dir}): the bench block is left as it is")
+    if not readme.is_file():
+        raise UserError(f"--readme {readme}: no such file")
+    changed = update_blocks(readme, readme_blocks(readme))
+    print(f"{'updated' if changed else 'checked'} the ladder and demo blocks of {readme}")
     return 0

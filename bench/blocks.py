@@ -1,0 +1,140 @@
+"""The README blocks generated from committed result files (never typed by hand).
+
+* ``ladder``: the demo bundle's graphs, rung by rung, from ``edge/bundles/demo/bundle.json`` (what
+  each graph is, which CPUs it is right for, its val mAP50 and its CPU latency at build time);
+* ``demo``: one row per machine that ran the daemon demo, from ``bench/results/*/demo.json``
+  (written by ``edge-bench demo``): the rung the plan chose and what it cost in mAP50, the rate
+  and largest gap per camera, the guarantee.
+
+Each block sits between ``<!-- NAME:begin -->`` and ``<!-- NAME:end -->`` in the README;
+``edge-bench readme`` rewrites them (tests/bench check that the committed README is what the
+committed files give).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from calib.errors import UserError
+
+ROOT = Path(__file__).resolve().parents[1]
+DEMO_BUNDLE = ROOT / "edge" / "bundles" / "demo"
+RESULTS = Path(__file__).resolve().parent / "results"
+
+
+def markers(name: str) -> tuple[str, str]:
+    return f"<!-- {name}:begin -->", f"<!-- {name}:end -->"
+
+
+def replace_named_block(text: str, name: str, block: str, where: str = "README.md") -> str:
+    """``text`` with the ``name`` block's content replaced by ``block``."""
+    begin, end = markers(name)
+    b, e = text.find(begin), text.find(end)
+    if b < 0 or e < 0:
+        raise UserError(f"{where}: no '{begin}' ... '{end}' markers; add both lines where the {name} block goes")
+    if text.count(begin) > 1 or text.count(end) > 1:
+        raise UserError(f"{where}: the {name} markers appear more than once; keep one of each")
+    if e < b:
+        raise UserError(f"{where}: '{end}' comes before '{begin}'; put the begin marker first")
+    return text[: b + len(begin)] + "\n" + block.strip("\n") + "\n" + text[e:]
+
+
+def _f(v, spec=".4f", empty="-"):
+    return empty if v is None else format(v, spec)
+
+
+def ladder_block(bundle_dir: str | Path = DEMO_BUNDLE, relative_to: str | Path = ROOT) -> str:
+    """The rungs and graphs of a bundle, from its bundle.json."""
+    import os
+
+    from edge.bundle import load_bundle
+
+    b = load_bundle(bundle_dir, verify=False)
+    info = b.info
+    lat = {s.get("file"): s.get("latency_ms") for s in info.stages if s.get("file")}
+    rel = Path(os.path.relpath(Path(bundle_dir).resolve(), Path(relative_to).resolve())).as_posix()
+    splits = sorted({g.accuracy.split for g in info.graphs.values() if g.accuracy})
+    n_img = sorted({g.accuracy.images for g in info.graphs.values() if g.accuracy})
+    L = [f"Generated from [{rel}/bundle.json]({rel}/bundle.json) (`edge-bench readme`). mAP50 on the "
+         f"{'/'.join(splits) or '-'} split ({'/'.join(map(str, n_img)) or '-'} frames) through each graph at its own input "
+         f"size; CPU ms: onnxruntime, {info.provenance.get('threads', 2) if isinstance(info.provenance, dict) else 2} threads, "
+         "batch 1, median at build time on the build machine (report.md). \"Q/DQ reference\": the build machine could not run "
+         "that form exactly, so its mAP is that of the graph's Q/DQ arithmetic, what a CPU it is right for computes.", ""]
+    L.append("| rung | graph | form | right for | val mAP50 | mAP50-95 | CPU ms at build |")
+    L.append("|---|---|---|---|---:|---:|---:|")
+    for size in b.rungs():
+        for key, g in b.graphs_at(size).items():
+            acc = g.accuracy
+            m = _f(acc.map50 if acc else None) + (" (Q/DQ reference)" if acc and acc.evaluated_as == "qdq-reference" else "")
+            L.append(f"| {size[0]}x{size[1]} | `{key}` | {g.form or g.precision} | {', '.join(g.isa) or 'any CPU'} | {m} | "
+                     f"{_f(acc.map50_95 if acc else None)} | {_f(lat.get(g.file), '.1f')} |")
+    return "\n".join(L) + "\n"
+
+
+def load_demo_results(results_dir: str | Path = RESULTS) -> list[dict]:
+    out = []
+    for p in sorted(Path(results_dir).glob("*/demo.json")):
+        try:
+            d = json.loads(p.read_text())
+        except (OSError, json.JSONDecodeError) as exc:
+            raise UserError(f"{p}: not readable JSON ({exc}); rerun edge-bench demo on that machine") from None
+        if d.get("schema") != "earlap-demo-result":
+            raise UserError(f"{p}: not an edge-bench demo result (schema {d.get('schema')!r})")
+        d["_machine_id"] = p.parent.name
+        out.append(d)
+    return out
+
+
+def demo_block(results: list[dict]) -> str:
+    """One row per machine: what `make demo` did there."""
+    if not results:
+        return "No demo result recorded yet (`edge-bench demo`).\n"
+    L = ["Generated from `bench/results/<machine>/demo.json` (`edge-bench demo`, which runs exactly what `make demo` runs, "
+         "then `edge-bench readme`). Bar: >= 5.0 Hz on every camera, no gap above 220 ms, in strict mode.", "",
+         "| machine | CPU (INT8 kernel) | date | mode | rung chosen (graph, val mAP50) | mAP50 cost | Hz per camera | largest gap | "
+         "deadline misses | guarantee held |",
+         "|---|---|---|---|---|---:|---|---:|---:|---|"]
+    for d in results:
+        s = d["summary"]
+        host = s.get("host") or {}
+        lad = s.get("ladder") or {}
+        cams = s["cameras"].values()
+        hz = [c["achieved_hz"] for c in cams if c.get("achieved_hz") is not None]
+        gaps = [c["max_gap_ms"] for c in cams if c.get("max_gap_ms") is not None]
+        rung = f"{lad.get('chosen', '-')} (`{lad.get('graph', '-')}`, {_f(lad.get('map50'))})"
+        cost = lad.get("map50_cost_points")
+        L.append(f"| `{d['_machine_id']}` | {host.get('cpu', '?')}: {' '.join(host.get('isa', []))} ({host.get('int8_kernel', '?')}) | "
+                 f"{d['created_utc'][:10]} | {s['mode']} | {rung} | {_f(cost, '.2f')} points | "
+                 f"{_f(min(hz) if hz else None, '.2f')}-{_f(max(hz) if hz else None, '.2f')} | {_f(max(gaps) if gaps else None, '.0f')} ms | "
+                 f"{s['deadline_misses']} | {str(bool(s.get('guarantee_held'))).lower()} |")
+    L.append("")
+    for d in results:
+        s = d["summary"]
+        lad = s.get("ladder") or {}
+        tried = "; ".join(f"{r['size']} {r['graph']} busy {r['busy_ms']:.0f} / budget {r['budget_ms']:.0f} ms "
+                          f"{'feasible' if r['feasible'] else 'infeasible'}" for r in lad.get("rungs", []))
+        sel = (s.get("detector") or {}).get("selection") or {}
+        L.append(f"- `{d['_machine_id']}` (`{d['command']}`): rungs tried: {tried or '-'}; detector: {sel.get('chosen', '-')}, "
+                 f"{sel.get('reason', '-')}.")
+    return "\n".join(L) + "\n"
+
+
+def update_blocks(readme: str | Path, blocks: dict[str, str]) -> bool:
+    """Rewrite the named blocks of ``readme`` atomically; True if it changed."""
+    from calib.atomic import atomic_write_text
+
+    p = Path(readme)
+    text = p.read_text(encoding="utf-8")
+    new = text
+    for name, block in blocks.items():
+        new = replace_named_block(new, name, block, str(p))
+    if new != text:
+        atomic_write_text(p, new)
+    return new != text
+
+
+def readme_blocks(readme: str | Path = ROOT / "README.md") -> dict[str, str]:
+    """Every generated block of the project README, from the committed files."""
+    rel = Path(readme).resolve().parent
+    return {"ladder": ladder_block(DEMO_BUNDLE, rel), "demo": demo_block(load_demo_results())}
