@@ -119,3 +119,32 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes, *, perm: int | None
 
 def atomic_write_text(path: str | os.PathLike, text: str, *, perm: int | None = None, make_parents: bool = False) -> None:
     atomic_write_bytes(path, text.encode("utf-8"), perm=perm, make_parents=make_parents)
+
+
+def json_safe(x):
+    """``x`` with every non-finite float as None (JSON has no NaN), numpy scalars and arrays as Python
+    values, paths as strings, tuples as lists and keys as strings: what strict JSON can hold."""
+    import math
+
+    if isinstance(x, dict):
+        return {str(k): json_safe(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [json_safe(v) for v in x]
+    if isinstance(x, bool) or x is None or isinstance(x, (str, int)):
+        return x
+    if isinstance(x, float):
+        return x if math.isfinite(x) else None
+    if isinstance(x, os.PathLike):
+        return os.fspath(x)
+    if hasattr(x, "tolist"):  # numpy scalars and arrays
+        return json_safe(x.tolist())
+    return str(x)
+
+
+def atomic_write_json(path: str | os.PathLike, data, *, indent: int | None = 1, perm: int | None = None,
+                      make_parents: bool = False) -> None:
+    """Write ``data`` as strict JSON (no NaN/Infinity: :func:`json_safe`) atomically."""
+    import json
+
+    atomic_write_text(path, json.dumps(json_safe(data), indent=indent, allow_nan=False) + "\n", perm=perm,
+                      make_parents=make_parents)

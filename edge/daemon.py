@@ -41,7 +41,7 @@ from pathlib import Path
 
 import numpy as np
 
-from calib.atomic import atomic_write_text
+from calib.atomic import atomic_write_json
 from calib.errors import UserError
 from calib._cli import StderrHandler
 from edge.config import DaemonConfig, resolve_path
@@ -221,11 +221,6 @@ def _iou(a, b) -> float:
     inter = max(0.0, x2 - x1) * max(0.0, y2 - y1)
     ua = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
     return inter / ua if ua > 0 else 0.0
-
-
-def _atomic_write_json(path: Path, data: dict) -> None:
-    text = json.dumps(data, indent=1, default=lambda v: None if isinstance(v, float) and not math.isfinite(v) else str(v))
-    atomic_write_text(path, text + "\n")
 
 
 def _finite(v):
@@ -1092,7 +1087,7 @@ class Daemon:
                     except Exception:
                         pass
         self.detector.close()
-        _atomic_write_json(self.out_dir / "summary.json", summary)
+        atomic_write_json(self.out_dir / "summary.json", summary)
         log.info("summary written to %s", self.out_dir / "summary.json")
         return summary
 

@@ -408,7 +408,6 @@ def build(args) -> Path:
     stages = _Stages(imgsz, args.threads, args.latency_runs, data, args.val_images, args.workers, work, progress=True)
     notes: list[str] = []
     try:
-        final_is = "original"
         stages.add_torch("original", model, checked=False)
         prune_info = None
         if args.prune_size is not None or args.prune_macs is not None:
@@ -635,17 +634,9 @@ def _settings(args, prune_info, n_swapped, calib_info, targets, int8_choice=None
 
 
 def _json_clean(obj):
-    import math
+    from calib.atomic import json_safe
 
-    if isinstance(obj, dict):
-        return {str(k): _json_clean(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_json_clean(v) for v in obj]
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    if hasattr(obj, "item") and callable(obj.item):
-        return _json_clean(obj.item())
-    return obj
+    return json_safe(obj)
 
 
 def run(args) -> int:

@@ -25,7 +25,6 @@ import os
 import sys
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Callable
 
 import numpy as np
@@ -55,20 +54,7 @@ def file_sha256(path: str | os.PathLike) -> str:
     return h.hexdigest()
 
 
-def _json_safe(x):
-    if isinstance(x, dict):
-        return {str(k): _json_safe(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_json_safe(v) for v in x]
-    if isinstance(x, (np.floating, float)):
-        return None if not math.isfinite(float(x)) else float(x)
-    if isinstance(x, np.integer):
-        return int(x)
-    if isinstance(x, np.ndarray):
-        return _json_safe(x.tolist())
-    if isinstance(x, Path):
-        return str(x)
-    return x
+from calib.atomic import json_safe as _json_safe  # noqa: E402  (one implementation: strict JSON)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -274,14 +260,16 @@ def score(gts, dets, names, *, thresholds: bool = True, conf_floor: float = 0.0,
 def evaluate(model_or_callable, data, *, split: str = "val", imgsz: tuple[int, int] | None = None, batch: int = 8,
              conf: float = 0.001, iou: float = 0.6, max_det: int = 300, workers: int = 2, thresholds: bool = True,
              beta: float = 1.0, backend: str = "auto", input_format: str = "float_nchw_rgb", progress: bool = True,
-             names=None, max_images: int | None = None) -> EvalResult:
+             names=None, max_images: int | None = None, device: str = "auto") -> EvalResult:
     """Evaluate a torch model or a prediction callable on a split of a dataset.
 
     ``data``: a data.yaml path, a :class:`~models.data.DataConfig`, or a ready
     :class:`~models.data.YoloDataset` (then ``split``/``imgsz`` are taken from it).
     ``imgsz`` (W, H): the network input; default 1280x768. ``conf``/``iou``: the NMS settings
     for mAP (low confidence, as upstream's val). ``thresholds``: also search t_l (F-beta optimal,
-    ``beta`` = 1 is the paper's F1). Returns an :class:`EvalResult`.
+    ``beta`` = 1 is the paper's F1). ``device`` (``auto|cpu|cuda|cuda:N``; auto: CUDA if
+    available): where a torch model runs (it is moved back afterwards; a callable runs where it
+    runs). Returns an :class:`EvalResult`.
     """
     t0 = time.perf_counter()
     if isinstance(data, YoloDataset):
@@ -301,13 +289,20 @@ def evaluate(model_or_callable, data, *, split: str = "val", imgsz: tuple[int, i
     if model_nc is not None and int(model_nc) != ds.nc:
         raise UserError(f"the model has nc={model_nc} but the dataset has nc={ds.nc}; evaluate on a dataset with "
                         f"the model's classes")
-    restore = None
+    restore = home = dev = None
     if hasattr(model_or_callable, "parameters") and hasattr(model_or_callable, "eval"):
         if input_format != "float_nchw_rgb":
             raise ValueError("a torch model takes input_format='float_nchw_rgb'")
         check_imgsz(model_or_callable, ds.imgsz, "--imgsz")
+        from models.distributed import resolve_device
+
+        dev = resolve_device(device)
+        first = next(iter(model_or_callable.parameters()), None)
+        home = first.device if first is not None else None
         restore = model_or_callable.training
         model_or_callable.eval()
+        if home is not None and home != dev:
+            model_or_callable.to(dev)
         predict = torch_predictor(model_or_callable)
     elif callable(model_or_callable):
         predict = model_or_callable
@@ -319,6 +314,8 @@ def evaluate(model_or_callable, data, *, split: str = "val", imgsz: tuple[int, i
     finally:
         if restore:
             model_or_callable.train()
+        if home is not None and home != dev:
+            model_or_callable.to(home)
     res = score(gts, dets, names, thresholds=thresholds, conf_floor=conf, beta=beta, backend=backend)
     res.settings.update({"split": split, "imgsz": list(ds.imgsz), "conf": conf, "iou": iou, "max_det": max_det,
                          "beta": beta, "iou_match": 0.5, "input_format": input_format})
@@ -350,6 +347,7 @@ def add_arguments(p) -> None:
                    help="COCO implementation (default auto: faster-coco-eval if installed, else pycocotools)")
     p.add_argument("--max-images", type=int, default=None, help="evaluate only the first N images of the split")
     p.add_argument("--threads", type=int, default=None, help="torch threads (default: all cores)")
+    p.add_argument("--device", default="auto", help="auto (CUDA if available, else CPU), cpu, cuda or cuda:N")
 
 
 def _check_args(args) -> None:
@@ -385,8 +383,10 @@ def run(args) -> int:
     import torch
 
     import models
+    from models.distributed import resolve_device
 
     _check_args(args)
+    device = resolve_device(args.device)
     torch.set_num_threads(args.threads or os.cpu_count() or 1)
     data = load_data_config(args.data)
     model = models.load_model(args.weights)
@@ -395,7 +395,7 @@ def run(args) -> int:
     log.info("evaluating %s on %s [%s] at %dx%d", args.weights, args.data, args.split, *imgsz)
     res = evaluate(model, data, split=args.split, imgsz=imgsz, batch=args.batch, conf=args.conf, iou=args.iou,
                    max_det=args.max_det, workers=args.workers, beta=args.beta, backend=args.backend,
-                   max_images=args.max_images)
+                   max_images=args.max_images, device=str(device))
     res.provenance["weights"] = {"path": str(args.weights), "sha256": file_sha256(args.weights)}
     model_prov = getattr(model, "provenance", None)
     if isinstance(model_prov, dict) and model_prov:

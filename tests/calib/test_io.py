@@ -464,3 +464,25 @@ def test_atomic_writes_leave_old_or_new_never_half(tmp_path):
     assert (target.stat().st_mode & 0o777) == (0o644 & ~umask)  # not mkstemp's 0600
     with pytest.raises(UserError, match="does not exist"):
         atomic_write_text(tmp_path / "missing" / "x.txt", "x")
+
+
+def test_json_is_written_strict(tmp_path):
+    """NaN and Infinity are not JSON: they are written as null (a summary with a camera that never
+    ran must still be read by any JSON parser)."""
+    import json
+    import math
+
+    from calib.atomic import atomic_write_json, json_safe
+
+    data = {"a": math.nan, "b": [1.0, math.inf, -math.inf], "c": np.float32(0.5), "d": np.arange(3), 4: (np.int64(2),),
+            "e": tmp_path, "f": True, "g": None}
+    safe = json_safe(data)
+    assert safe == {"a": None, "b": [1.0, None, None], "c": 0.5, "d": [0, 1, 2], "4": [2], "e": str(tmp_path), "f": True,
+                    "g": None}
+    p = tmp_path / "x.json"
+    atomic_write_json(p, data)
+
+    def refuse(name):
+        raise AssertionError(f"{name} in strict JSON")
+
+    assert json.loads(p.read_text(), parse_constant=refuse) == safe

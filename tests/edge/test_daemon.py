@@ -132,7 +132,11 @@ def test_json_log_lines():
 def test_short_run_writes_a_sane_summary(kit, tmp_path):
     out = tmp_path / "out"
     s = run_daemon(make(kit, tmp_path, rate={"extra": {"enabled": False}}), out, duration=3.0)
-    on_disk = json.loads((out / "summary.json").read_text())
+
+    def refuse(name):  # NaN / Infinity are not JSON
+        raise AssertionError(f"{name} in summary.json")
+
+    on_disk = json.loads((out / "summary.json").read_text(), parse_constant=refuse)
     assert on_disk["schema"] == "earlap-run-summary" and on_disk["cameras"].keys() == set(CAMS)
     assert s["guarantee"] is True and s["plan"]["feasible"] and s["mode"] == "strict"
     assert s["bar"] == {"min_rate_hz": 2.0, "max_gap_ms": 550.0}  # 1/hz + 10 %
