@@ -20,8 +20,6 @@ __all__ = [
     "Camera",
     "Lidar",
     "Rig",
-    "load_rig",
-    "save_rig",
     "check_rotation",
     "make_transform",
     "invert_transform",
@@ -302,17 +300,3 @@ class Rig:
     def __repr__(self) -> str:
         lid = self.lidar.name if self.lidar is not None else None
         return f"Rig(name={self.name!r}, cameras={list(self.cameras)}, lidar={lid!r})"
-
-
-def load_rig(path) -> Rig:
-    """Read and validate a rig YAML file; raises :class:`calib.errors.UserError` (file, key, reason)."""
-    from calib.io import load_rig as _load
-
-    return _load(path)
-
-
-def save_rig(rig: Rig, path) -> None:
-    """Write ``rig`` as a version-1 rig YAML file, atomically."""
-    from calib.io import save_rig as _save
-
-    _save(rig, path)

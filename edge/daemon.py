@@ -886,8 +886,6 @@ class Daemon:
                 if self.gt_runner is not None:
                     if gt_ids[k] is None:
                         st["f3_fp"] += 1
-                    votes = self.obj_votes.setdefault(res.object_id, {})
-                    votes[gt_ids[k]] = votes.get(gt_ids[k], 0) + 1
                 self.f4.offer(res.object_id, obs, res.distance_m)
                 cpu.add("f4", time.thread_time() - t4)
 
@@ -973,7 +971,6 @@ class Daemon:
         self.det_latency: deque[float] = deque(maxlen=200000)
         self.gt_inferred: set[int] = set()
         self.gt_detected: set[int] = set()
-        self.obj_votes: dict[str, dict] = {}
         self.n_reports = 0
         self.report_latest = {}
         self._unsaved: list = []

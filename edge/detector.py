@@ -74,10 +74,6 @@ class DetectorStats:
     infer_s: float = 0.0
     post_s: float = 0.0
 
-    def per_frame_ms(self) -> dict[str, float]:
-        n = max(self.frames, 1)
-        return {"pre": 1e3 * self.pre_s / n, "infer": 1e3 * self.infer_s / n, "post": 1e3 * self.post_s / n}
-
 
 def expected_anchor_count(width: int, height: int, strides: Sequence[int], anchors_px) -> int:
     """Rows of the decoded output: sum over levels of na * (H / s) * (W / s)."""
@@ -503,10 +499,6 @@ class Detector:
             tensors.append(buf[: len(chunk)].copy())
             geoms += g
         return np.concatenate(tensors, axis=0), geoms
-
-    def postprocess(self, output: np.ndarray, geometry: Letterbox | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """One image's (rows, 5 + nc) output -> (boxes xyxy source px, scores, classes)."""
-        return self._post(output, geometry)
 
     def describe(self) -> dict:
         return {

@@ -86,33 +86,6 @@ def channel_map(model) -> dict[str, list[int]]:
     return {n: [m.in_channels, m.out_channels] for n, m in model.named_modules() if isinstance(m, torch.nn.Conv2d)}
 
 
-def apply_channel_map(model, channels: dict) -> None:
-    """Resize the convolutions (and the BatchNorm after each) of a freshly built model to ``channels``
-    so that a pruned model's state_dict loads into it. In place; weights are left uninitialized
-    (load the state_dict next)."""
-    import torch
-    from torch import nn
-
-    mods = dict(model.named_modules())
-    for name, (cin, cout) in channels.items():
-        conv = mods.get(name)
-        if not isinstance(conv, nn.Conv2d):
-            raise UserError(f"channel map names {name!r}, which is not a convolution of this model; the checkpoint does not match its config")
-        if (conv.in_channels, conv.out_channels) == (cin, cout):
-            continue
-        if conv.groups != 1:
-            raise UserError(f"{name}: grouped convolutions cannot be resized")
-        new = nn.Conv2d(cin, cout, conv.kernel_size, conv.stride, conv.padding, conv.dilation, 1, conv.bias is not None)
-        parent_name, _, attr = name.rpartition(".")
-        parent = mods[parent_name] if parent_name else model
-        setattr(parent, attr, new)
-        bn = getattr(parent, "bn", None)
-        if isinstance(bn, nn.BatchNorm2d) and attr == "conv" and bn.num_features != cout:
-            parent.bn = nn.BatchNorm2d(cout, eps=bn.eps, momentum=bn.momentum)
-    with torch.no_grad():
-        model.eval()
-
-
 def _pruner_class():
     import torch_pruning as tp
 
