@@ -403,15 +403,10 @@ def readme_section(results: dict, results_dir: str | os.PathLike, relative_to: s
 
 
 def replace_block(text: str, block: str, where: str = "README.md") -> str:
-    """``text`` with everything between the markers replaced by ``block``."""
-    b, e = text.find(BEGIN), text.find(END)
-    if b < 0 or e < 0:
-        raise UserError(f"{where}: no '{BEGIN}' ... '{END}' markers; add both lines where the benchmark section goes")
-    if text.count(BEGIN) > 1 or text.count(END) > 1:
-        raise UserError(f"{where}: the bench markers appear more than once; keep one '{BEGIN}' and one '{END}'")
-    if e < b:
-        raise UserError(f"{where}: '{END}' comes before '{BEGIN}'; put the begin marker first")
-    return text[: b + len(BEGIN)] + "\n" + block.strip("\n") + "\n" + text[e:]
+    """``text`` with everything between the bench markers replaced by ``block``."""
+    from bench.blocks import replace_named_block
+
+    return replace_named_block(text, "bench", block, where)
 
 
 def update_readme(readme: str | os.PathLike, block: str) -> None:
