@@ -121,13 +121,15 @@ def demo_block(results: list[dict]) -> str:
 
 
 def update_blocks(readme: str | Path, blocks: dict[str, str]) -> bool:
-    """Rewrite the named blocks of ``readme`` atomically; True if it changed."""
+    """Rewrite the named blocks of ``readme`` that it has markers for, atomically; True if it changed."""
     from calib.atomic import atomic_write_text
 
     p = Path(readme)
     text = p.read_text(encoding="utf-8")
     new = text
     for name, block in blocks.items():
+        if markers(name)[0] not in new and markers(name)[1] not in new:
+            continue  # a README without this block (another project's, a test's)
         new = replace_named_block(new, name, block, str(p))
     if new != text:
         atomic_write_text(p, new)
