@@ -391,9 +391,11 @@ class BatchLoader:
     """
 
     def __init__(self, dataset: YoloDataset, batch_size: int, shuffle: bool = False, workers: int = 2,
-                 drop_last: bool = False, prefetch: int = 2):
+                 drop_last: bool = False, prefetch: int = 2, rank: int = 0, world_size: int = 1):
         if batch_size <= 0:
             raise UserError(f"--batch must be positive, got {batch_size}")
+        if not 0 <= int(rank) < int(world_size):
+            raise ValueError(f"rank {rank} is not in 0..{int(world_size) - 1}")
         self.dataset = dataset
         self.batch_size = int(batch_size)
         self.shuffle = shuffle
@@ -401,18 +403,27 @@ class BatchLoader:
         self.drop_last = drop_last
         self.prefetch = max(1, int(prefetch))
         self.epoch = 0
+        self.rank, self.world_size = int(rank), int(world_size)
 
     def __len__(self) -> int:
-        n = len(self.dataset)
-        return n // self.batch_size if self.drop_last and n >= self.batch_size else math.ceil(n / self.batch_size)
+        n, g = len(self.dataset), self.batch_size * self.world_size
+        return n // g if self.drop_last and n >= g else math.ceil(n / g)
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = int(epoch)
 
     def _chunks(self) -> list[np.ndarray]:
+        """This rank's index chunks. The distributed sampler: the epoch's order (the same on every
+        rank) is cut into global batches of ``batch_size x world_size``; rank r takes the r-th
+        contiguous part of each (a partial last batch is split as evenly as possible). So the
+        ranks see disjoint shards, and global batch k holds exactly the images of batch k of a
+        one-process loader with ``batch_size x world_size``."""
         order = epoch_order(len(self.dataset), self.dataset.seed, self.epoch, self.shuffle)
-        chunks = [order[i : i + self.batch_size] for i in range(0, len(order), self.batch_size)]
-        return chunks[: len(self)]
+        g = self.batch_size * self.world_size
+        chunks = [order[i : i + g] for i in range(0, len(order), g)][: len(self)]
+        if self.world_size == 1:
+            return chunks
+        return [np.array_split(c, self.world_size)[self.rank] for c in chunks]
 
     def __iter__(self) -> Iterator[Batch]:
         chunks = self._chunks()
