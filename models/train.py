@@ -20,6 +20,8 @@ At the end ``best.pt`` is evaluated fully (thresholds t_l) into ``RUN_DIR/eval.j
 
 from __future__ import annotations
 
+import argparse
+import contextlib
 import copy
 import csv
 import dataclasses
@@ -37,6 +39,7 @@ import yaml
 from calib.errors import UserError
 from models.augment import AugmentConfig
 from models.data import BatchLoader, DataConfig, YoloDataset, load_data_config
+from models.distributed import AMP_MODES
 from models.evaluate import atomic_write_text, check_imgsz, evaluate, file_sha256
 
 log = logging.getLogger(__name__)
@@ -227,16 +230,8 @@ def _check_data_vs_model(model, data: DataConfig) -> None:
 # the loop
 
 
-def _train(model, data, *, imgsz, epochs, out, batch, crop, optimizer, lr0, schedule, hyp, workers, seed, patience,
-           val_images, val_every, final_eval, progress, provenance, _resume_state) -> TrainResult:
-    import torch
-
-    import models
-    from models.loss import DetectionLoss
-
-    t_start = time.time()
-    out = Path(out)
-    cfg = data if isinstance(data, DataConfig) else load_data_config(data)
+def _check_settings(model, cfg: DataConfig, *, imgsz, crop, epochs, optimizer, lr0, schedule, hyp):
+    """The checks of a run's settings against its model and data; returns (imgsz, crop, lr0)."""
     _check_data_vs_model(model, cfg)
     imgsz = (int(imgsz[0]), int(imgsz[1]))
     crop = None if crop is None else (int(crop[0]), int(crop[1]))
@@ -247,40 +242,84 @@ def _train(model, data, *, imgsz, epochs, out, batch, crop, optimizer, lr0, sche
         raise UserError(f"--epochs must be positive, got {epochs}")
     if optimizer not in OPTIMIZERS:
         raise UserError(f"--optimizer {optimizer}: one of {', '.join(OPTIMIZERS)}")
-    lf = lr_factor(schedule, epochs, hyp.lrf)
+    lr_factor(schedule, epochs, hyp.lrf)
     if lr0 is None:
         lr0 = hyp.lr0 if hyp.lr0 is not None else (0.01 if optimizer == "sgd" else 0.001)
     if not lr0 > 0:
         raise UserError(f"--lr0 must be positive, got {lr0}")
     if hyp.nbs <= 0:
         raise UserError(f"hyperparameter nbs must be positive, got {hyp.nbs}")
+    return imgsz, crop, lr0
+
+
+def _train(model, data, *, imgsz, epochs, out, batch, crop, optimizer, lr0, schedule, hyp, workers, seed, patience,
+           val_images, val_every, final_eval, progress, provenance, _resume_state, dev, amp, channels_last, sync_bn,
+           world) -> TrainResult:
+    import torch
+
+    import models
+    from models import distributed as dd
+    from models.loss import DetectionLoss
+
+    t_start = time.time()
+    out = Path(out)
+    cfg = data if isinstance(data, DataConfig) else load_data_config(data)
+    imgsz, crop, lr0 = _check_settings(model, cfg, imgsz=imgsz, crop=crop, epochs=epochs, optimizer=optimizer,
+                                       lr0=lr0, schedule=schedule, hyp=hyp)
+    lf = lr_factor(schedule, epochs, hyp.lrf)
+    main = world.main
+    progress = progress and main
     model.names = list(cfg.names)
-    # channels-last convolutions: ~20 % faster training on this CPU (docs/training.md, Speed)
-    model.to(memory_format=torch.channels_last)
+    # float32 master weights on the device (autocast does the mixed precision)
+    model.to(device=dev, dtype=torch.float32)
+    if channels_last:  # measured faster training on this CPU (docs/training.md, Speed)
+        model.to(memory_format=torch.channels_last)
+    if sync_bn and world.distributed:
+        model = torch.nn.SyncBatchNorm.convert_sync_batchnorm(model)  # in place below the top module
 
     train_ds = YoloDataset.from_config(cfg, "train", imgsz, augment=hyp.augment(), crop=crop, seed=seed)
+    if len(train_ds) < world.world_size:
+        raise UserError(f"{cfg.yaml_path}: {len(train_ds)} training image(s) for {world.world_size} processes; "
+                        f"each process needs at least one (start fewer)")
     val_files = cfg.images("val")
     val_ds = YoloDataset(val_files[: val_images or None], cfg.nc, imgsz, source=f"{cfg.yaml_path} [val]")
-    loader = BatchLoader(train_ds, batch, shuffle=True, workers=workers, drop_last=len(train_ds) >= batch)
+    global_batch = batch * world.world_size  # each rank takes `batch` images of every global batch
+    loader = BatchLoader(train_ds, batch, shuffle=True, workers=workers, drop_last=len(train_ds) >= global_batch,
+                         rank=world.rank, world_size=world.world_size)
     nb = len(loader)
     train_size = crop or imgsz
     loss_fn = DetectionLoss(model, train_size, hyp.loss())
 
-    accumulate = max(round(hyp.nbs / batch), 1)
-    weight_decay = hyp.weight_decay * batch * accumulate / hyp.nbs
-    opt = make_optimizer(model, optimizer, lr0, hyp.momentum, weight_decay)
-    ema = ModelEMA(model, hyp.ema_decay, hyp.ema_tau)
+    accumulate = max(round(hyp.nbs / global_batch), 1)
+    weight_decay = hyp.weight_decay * global_batch * accumulate / hyp.nbs
     nw = round(hyp.warmup_epochs * nb)  # warm-up iterations
     start_epoch, best_fitness, best_epoch, history = 0, -1.0, -1, []
     last_opt_step = -1
     best_state = None
 
-    if _resume_state is not None:
+    st = _resume_state
+    ema_weights = None
+    if st is not None:
         # ``model`` holds the EMA weights of last.pt; the training weights are in the train state.
-        st = _resume_state
+        ema_weights = {k: v.detach().clone() for k, v in model.state_dict().items()}
         model.load_state_dict(st["model"])
+    ema = ModelEMA(model, hyp.ema_decay, hyp.ema_tau)
+    dd.revert_sync_batchnorm(ema.ema)  # the EMA is evaluated on rank 0 alone: plain BatchNorm
+    net = model
+    if world.distributed:
+        from torch.nn.parallel import DistributedDataParallel
+
+        # The constructor broadcasts rank 0's parameters and buffers: every rank starts identical.
+        net = DistributedDataParallel(model, device_ids=[dev.index] if dev.type == "cuda" else None)
+    ema.ema.load_state_dict(ema_weights if ema_weights is not None else model.state_dict())
+    opt = make_optimizer(model, optimizer, lr0, hyp.momentum, weight_decay)
+    scaler = dd.grad_scaler(dev, amp)
+
+    if st is not None:
         ema.updates = int(st["ema_updates"])
-        opt.load_state_dict(st["optimizer"])
+        opt.load_state_dict(st["optimizer"])  # moved onto the parameters' device by torch
+        if scaler.is_enabled() and st.get("scaler"):
+            scaler.load_state_dict(st["scaler"])
         start_epoch = int(st["epoch"]) + 1
         best_fitness, best_epoch = float(st["best_fitness"]), int(st["best_epoch"])
         history = list(st["history"])
@@ -288,7 +327,6 @@ def _train(model, data, *, imgsz, epochs, out, batch, crop, optimizer, lr0, sche
         torch.set_rng_state(st["torch_rng"])
         log.info("resuming %s at epoch %d/%d", out, start_epoch + 1, epochs)
 
-    out.mkdir(parents=True, exist_ok=True)
     base_prov = {
         "data": {"yaml": str(cfg.yaml_path.resolve()), "sha256": cfg.sha256, "names": list(cfg.names),
                  "train_images": len(train_ds), "val_images": len(val_ds)},
@@ -296,10 +334,17 @@ def _train(model, data, *, imgsz, epochs, out, batch, crop, optimizer, lr0, sche
         "crop": list(crop) if crop else None,
         "optimizer": optimizer, "lr0": lr0, "schedule": schedule, "batch": batch, "seed": seed,
         "epochs": epochs, "hyp": dataclasses.asdict(hyp),
+        "world_size": world.world_size, "device": dev.type, "amp": amp or "off", "channels_last": bool(channels_last),
+        "sync_bn": bool(sync_bn and world.distributed),
         **(provenance or {}),
     }
-    if _resume_state is None:
-        atomic_write_text(out / "args.yaml", yaml.safe_dump(base_prov, sort_keys=False))
+    if main:
+        out.mkdir(parents=True, exist_ok=True)
+        if st is None:
+            atomic_write_text(out / "args.yaml", yaml.safe_dump(base_prov, sort_keys=False))
+    if world.distributed:
+        log.info("%d processes, %d images per process and step (global batch %d), %d steps per epoch",
+                 world.world_size, batch, global_batch, nb)
 
     from tqdm import tqdm
 
@@ -328,34 +373,55 @@ def _train(model, data, *, imgsz, epochs, out, batch, crop, optimizer, lr0, sche
             else:
                 for g in opt.param_groups:
                     g["lr"] = lr0 * lf(epoch)
-            x = torch.from_numpy(b.images).float().div_(255).contiguous(memory_format=torch.channels_last)
-            preds = model(x)
-            loss, parts = loss_fn(preds, torch.from_numpy(b.targets))
-            if not torch.isfinite(loss):
-                raise RuntimeError(f"training diverged at epoch {epoch}, batch {i}: loss {loss.item()} "
-                                   f"(lower --lr0 or check the labels)")
-            loss.backward()
-            if ni - last_opt_step >= accumulate:
+            x = torch.from_numpy(b.images).to(dev, non_blocking=True).float().div_(255)
+            if channels_last:
+                x = x.contiguous(memory_format=torch.channels_last)
+            step = ni - last_opt_step >= accumulate
+            # Gradients are all-reduced (averaged over the ranks) only on the backward pass that
+            # precedes an optimizer step; accumulating passes stay local.
+            sync = net.no_sync() if world.distributed and not step else contextlib.nullcontext()
+            with sync:
+                with dd.autocast(dev, amp):
+                    preds = net(x)
+                loss, parts = loss_fn(preds, torch.from_numpy(b.targets))
+                # (with fp16 an overflow in the forward pass is the GradScaler's: it skips the step)
+                if amp != "fp16" and not torch.isfinite(loss):
+                    raise RuntimeError(f"training diverged at epoch {epoch}, batch {i}: loss {loss.item()} "
+                                       f"(lower --lr0 or check the labels)")
+                # The loss is (mean over this rank's batch) x its batch size; DDP averages the
+                # ranks' gradients, so x world size makes the step the one of the global batch.
+                scaler.scale(loss * world.world_size).backward()
+            if step:
+                scaler.unscale_(opt)
                 torch.nn.utils.clip_grad_norm_(model.parameters(), max_norm=hyp.clip_grad)
-                opt.step()
+                scaler.step(opt)
+                scaler.update()
                 opt.zero_grad(set_to_none=True)
                 ema.update(model)
                 last_opt_step = ni
-            mloss = (mloss * i + parts) / (i + 1)
+            mloss = (mloss * i + parts.cpu()) / (i + 1)
             n_img += len(b)
             pbar.set_postfix(box=f"{mloss[0]:.4f}", obj=f"{mloss[1]:.4f}", cls=f"{mloss[2]:.4f}",
                              targets=len(b.targets), refresh=False)
         pbar.close()
         t_train = time.perf_counter() - t_epoch
+        if world.distributed:  # the mean over all ranks (the same number of batches each) and all images
+            s = dd.all_sum([*mloss.tolist(), n_img], dev)
+            mloss, n_img = torch.tensor(s[:3]) / world.world_size, int(round(s[3]))
 
         row = {"epoch": epoch + 1, "train_box": float(mloss[0]), "train_obj": float(mloss[1]),
                "train_cls": float(mloss[2]), "train_loss": float(mloss.sum())}
         do_val = (epoch + 1) % max(1, val_every) == 0 or epoch + 1 == epochs
         if do_val:
-            r = evaluate(ema.ema, val_ds, batch=max(1, batch), workers=workers, thresholds=False,
-                         progress=progress, names=cfg.names)
-            row.update({"val_map50": r.map50, "val_map50_95": r.map})
-            fitness = r.fitness
+            vals = [float("nan")] * 3
+            if main:
+                r = evaluate(ema.ema, val_ds, batch=max(1, batch), workers=workers, thresholds=False,
+                             progress=progress, names=cfg.names, device=str(dev))
+                vals = [r.map50, r.map, r.fitness]
+            if world.distributed:  # every rank takes the same best/patience decisions
+                vals = dd.broadcast_floats(vals, dev)
+            row.update({"val_map50": vals[0], "val_map50_95": vals[1]})
+            fitness = vals[2]
         else:
             row.update({"val_map50": float("nan"), "val_map50_95": float("nan")})
             fitness = -1.0
@@ -365,37 +431,42 @@ def _train(model, data, *, imgsz, epochs, out, batch, crop, optimizer, lr0, sche
         improved = do_val and fitness > best_fitness
         if improved:
             best_fitness, best_epoch = fitness, epoch
-        metrics = {k: row[k] for k in ("val_map50", "val_map50_95")}
-        prov = {**base_prov, "epoch": epoch + 1, "metrics": {**metrics, "fitness": fitness},
-                "best_epoch": best_epoch + 1, "train_seconds": time.time() - t_start}
-        train_state = {
-            "model": model.state_dict(), "ema_updates": ema.updates, "optimizer": opt.state_dict(),
-            "epoch": epoch, "best_fitness": best_fitness, "best_epoch": best_epoch, "history": history,
-            "last_opt_step": last_opt_step, "torch_rng": torch.get_rng_state(), "args": base_prov,
-        }
-        # last.pt holds the EMA weights (what is evaluated and deployed) and the resume state.
-        models.save_checkpoint(ema.ema, out / "last.pt", provenance=prov, train_state=train_state, epoch=epoch + 1)
-        if improved:
-            models.save_checkpoint(ema.ema, out / "best.pt", provenance=prov)
-            best_state = {k: v.detach().clone() for k, v in ema.ema.state_dict().items()}
-        _write_results(out / RESULTS_FILE, history)
-        msg = (f"epoch {epoch + 1}/{epochs}: loss {row['train_loss']:.4f}  mAP50 {row['val_map50']:.4f}  "
-               f"mAP50-95 {row['val_map50_95']:.4f}  {row['train_images_per_s']:.2f} img/s")
-        log.info(msg)
+            best_state = {k: v.detach().to("cpu", torch.float32 if v.is_floating_point() else None, copy=True)
+                          for k, v in ema.ema.state_dict().items()}
+        if main:
+            metrics = {k: row[k] for k in ("val_map50", "val_map50_95")}
+            prov = {**base_prov, "epoch": epoch + 1, "metrics": {**metrics, "fitness": fitness},
+                    "best_epoch": best_epoch + 1, "train_seconds": time.time() - t_start}
+            # Checkpoints hold CPU tensors only (the EMA in float32): they load on any device.
+            train_state = dd.host_state({
+                "model": model.state_dict(), "ema_updates": ema.updates, "optimizer": opt.state_dict(),
+                "scaler": scaler.state_dict() if scaler.is_enabled() else None,
+                "epoch": epoch, "best_fitness": best_fitness, "best_epoch": best_epoch, "history": history,
+                "last_opt_step": last_opt_step, "torch_rng": torch.get_rng_state(), "args": base_prov,
+            })
+            host = dd.host_model(ema.ema)
+            # last.pt holds the EMA weights (what is evaluated and deployed) and the resume state.
+            models.save_checkpoint(host, out / "last.pt", provenance=prov, train_state=train_state, epoch=epoch + 1)
+            if improved:
+                models.save_checkpoint(host, out / "best.pt", provenance=prov)
+            _write_results(out / RESULTS_FILE, history)
+            log.info(f"epoch {epoch + 1}/{epochs}: loss {row['train_loss']:.4f}  mAP50 {row['val_map50']:.4f}  "
+                     f"mAP50-95 {row['val_map50_95']:.4f}  {row['train_images_per_s']:.2f} img/s")
         if patience > 0 and best_epoch >= 0 and epoch - best_epoch >= patience:
             log.info("no improvement for %d epochs: stopping early (best epoch %d)", patience, best_epoch + 1)
             break
 
     best_path = out / "best.pt" if (out / "best.pt").exists() else None
-    best_model = copy.deepcopy(ema.ema).to(memory_format=torch.contiguous_format)
+    best_model = dd.host_model(ema.ema)  # CPU, float32, contiguous, plain BatchNorm
     if best_state is not None:
         best_model.load_state_dict(best_state)
     elif best_path is not None:
         best_model.load_state_dict(models.load_model(best_path).state_dict())
     result = TrainResult(out, best_path, out / "last.pt" if (out / "last.pt").exists() else None, best_epoch + 1,
                          best_fitness, epoch + 1, history, best_model)
-    if final_eval and best_path is not None:
-        ev = evaluate(best_model, cfg, imgsz=imgsz, batch=max(1, batch), workers=workers, progress=progress)
+    if final_eval and best_path is not None and main:
+        ev = evaluate(best_model, cfg, imgsz=imgsz, batch=max(1, batch), workers=workers, progress=progress,
+                      device=str(dev))
         ev.provenance["weights"] = {"path": str(best_path), "sha256": file_sha256(best_path)}
         ev.provenance["training"] = base_prov
         ev.write_json(out / "eval.json")
@@ -407,28 +478,55 @@ def train(model, data, *, imgsz: tuple[int, int], epochs: int, out, batch: int =
           optimizer: str = "sgd", lr0: float | None = None, schedule: str = "linear", hyp: Hyp = Hyp(),
           workers: int = 2, seed: int = 0, patience: int = 0, val_images: int | None = None,
           val_every: int = 1, final_eval: bool = True, threads: int | None = None, progress: bool = True,
-          provenance: dict | None = None, _resume_state: dict | None = None) -> TrainResult:
+          provenance: dict | None = None, device: str = "auto", amp: str = "auto", channels_last: bool = True,
+          sync_bn: bool = False, _resume_state: dict | None = None) -> TrainResult:
     """Train ``model`` (a torch module in the models contract) on ``data`` (data.yaml or DataConfig).
 
     ``imgsz`` (W, H) is the full-frame network input (validation runs there); ``crop`` (W, H)
     trains on native-scale windows of it. ``out`` is the run folder. ``patience`` > 0 stops
     after that many epochs without a better fitness. ``val_images`` caps the per-epoch
     validation set (the final evaluation uses all of it). ``threads``: torch threads while
-    training (default: all cores; restored afterwards). Returns a :class:`TrainResult`; ``model``
-    itself ends with the last training weights.
+    training (default: all cores, divided among the processes of this machine; restored
+    afterwards). ``device``: ``auto|cpu|cuda|cuda:N``; ``amp``: ``auto|off|fp16|bf16``
+    (:func:`models.distributed.resolve_amp`); ``channels_last``: convolutions in NHWC memory.
+
+    Started by torchrun (``RANK``/``WORLD_SIZE`` set) or inside an initialized process group,
+    it trains data-parallel: ``batch`` images per process and step, rank 0 writes the run
+    folder; ``sync_bn`` (CUDA only) synchronizes BatchNorm statistics over the processes.
+
+    Returns a :class:`TrainResult` (its model on the CPU); ``model`` itself ends with the last
+    training weights in float32, on the device it came on.
     """
     import torch
 
+    from models import distributed as dd
+
+    world = dd.world_from_env()
+    dev = dd.place(dd.resolve_device(device), world)
+    amp_mode = dd.resolve_amp(amp, dev)
+    check_sync_bn(sync_bn, world.world_size, dev)
+    home = next(iter(model.parameters())).device
     before = torch.get_num_threads()
-    torch.set_num_threads(threads or os.cpu_count() or 1)
+    torch.set_num_threads(threads or max(1, (os.cpu_count() or 1) // max(1, world.local_world_size)))
+    created = dd.setup(world, dev)
     try:
         return _train(model, data, imgsz=imgsz, epochs=epochs, out=out, batch=batch, crop=crop, optimizer=optimizer,
                       lr0=lr0, schedule=schedule, hyp=hyp, workers=workers, seed=seed, patience=patience,
                       val_images=val_images, val_every=val_every, final_eval=final_eval, progress=progress,
-                      provenance=provenance, _resume_state=_resume_state)
+                      provenance=provenance, _resume_state=_resume_state, dev=dev, amp=amp_mode,
+                      channels_last=channels_last, sync_bn=sync_bn, world=world)
     finally:
         torch.set_num_threads(before)
-        model.to(memory_format=torch.contiguous_format)
+        dd.revert_sync_batchnorm(model)
+        model.to(device=home, memory_format=torch.contiguous_format)
+        dd.teardown(created)
+
+
+def check_sync_bn(sync_bn: bool, processes: int, device) -> None:
+    """--sync-bn needs CUDA: PyTorch's SyncBatchNorm has no CPU implementation."""
+    if sync_bn and processes > 1 and device.type != "cuda":
+        raise UserError("--sync-bn: PyTorch's SyncBatchNorm runs on CUDA devices only; on a CPU each process keeps "
+                        "its own BatchNorm statistics (leave --sync-bn out)")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -442,7 +540,7 @@ def add_arguments(p) -> None:
     src.add_argument("--weights", metavar="PT", help="fine-tune from a checkpoint (upstream .pt or the project's)")
     p.add_argument("--imgsz", nargs=2, type=int, metavar=("W", "H"), help="full-frame network input, e.g. 1280 768")
     p.add_argument("--epochs", type=int, help="number of epochs (with --resume: a new total, optional)")
-    p.add_argument("--batch", type=int, default=16, help="images per batch (default 16)")
+    p.add_argument("--batch", type=int, default=16, help="images per batch and process (default 16)")
     p.add_argument("--out", required=True, metavar="RUN_DIR", help="run folder: checkpoints, results.csv, eval.json")
     p.add_argument("--resume", action="store_true", help="continue the run in RUN_DIR from its last epoch")
     p.add_argument("--act", choices=("silu", "relu"), default=None, help="activation (default: the model's, silu)")
@@ -452,13 +550,24 @@ def add_arguments(p) -> None:
     p.add_argument("--crop", nargs=2, type=int, metavar=("W", "H"), default=None,
                    help="train on native-scale W x H windows of the letterboxed frames (e.g. 640 384)")
     p.add_argument("--workers", type=int, default=2, help="image loading threads (default 2)")
-    p.add_argument("--threads", type=int, default=None, help="torch threads (default: all cores)")
+    p.add_argument("--threads", type=int, default=None,
+                   help="torch threads per process (default: all cores / processes on this machine)")
     p.add_argument("--seed", type=int, default=0, help="seed of initialization, shuffling and augmentation")
     p.add_argument("--patience", type=int, default=0, help="stop after N epochs without improvement (0: never)")
     p.add_argument("--hyp", metavar="HYP.yaml", default=None, help="override hyperparameters (see docs/training.md)")
     p.add_argument("--mosaic", type=float, default=None, help="probability of a 4-image mosaic (default 1.0)")
     p.add_argument("--val-images", type=int, default=None, help="per-epoch validation on the first N val images")
     p.add_argument("--val-every", type=int, default=1, help="validate every N epochs (default 1; always the last)")
+    p.add_argument("--device", default="auto", help="auto (CUDA if available, else CPU), cpu, cuda or cuda:N")
+    p.add_argument("--amp", default="auto", choices=AMP_MODES,
+                   help="mixed precision: auto (fp16 on CUDA, off on CPU), off, fp16 (CUDA), bf16 (AVX512-BF16/AMX CPUs)")
+    p.add_argument("--channels-last", action=argparse.BooleanOptionalAction, default=True,
+                   help="NHWC convolutions (default on: measured faster on CPU)")
+    p.add_argument("--nproc", type=int, default=None,
+                   help="data-parallel processes on this machine, started through torchrun (CPU: at most the "
+                        "cores, CUDA: at most the GPUs)")
+    p.add_argument("--sync-bn", action="store_true", help="synchronize BatchNorm statistics across processes (CUDA)")
+
 
 
 def _need(args, *names):
@@ -467,17 +576,20 @@ def _need(args, *names):
             raise UserError(f"--{n.replace('_', '-')} is required (unless --resume)")
 
 
-def run(args) -> int:
+def _runtime(args) -> dict:
+    """The settings that may be given again on --resume (they do not change what is trained)."""
+    return {"workers": args.workers, "patience": args.patience, "val_images": args.val_images,
+            "val_every": args.val_every, "threads": args.threads, "device": args.device, "amp": args.amp,
+            "channels_last": args.channels_last, "sync_bn": args.sync_bn}
+
+
+def _prepare(args):
+    """Everything a new run needs before training: (model, data, train() keywords); UserErrors first."""
     import torch
 
     import models
 
     out = Path(args.out)
-    if args.resume:
-        _report(resume(out, epochs=args.epochs, workers=args.workers, patience=args.patience,
-                       val_images=args.val_images, val_every=args.val_every, threads=args.threads))
-        return 0
-
     _need(args, "data", "imgsz", "epochs")
     if args.cfg is None and args.weights is None:
         raise UserError("give --cfg NAME (from scratch) or --weights PT (fine-tune)")
@@ -502,23 +614,79 @@ def run(args) -> int:
             model = _swap_activation(model, args.act, args.weights)
         prov = {"cfg": model.cfg.get("name") if isinstance(model.cfg, dict) else None,
                 "parent": {"path": str(args.weights), "sha256": file_sha256(args.weights)}}
-    res = train(model, data, imgsz=tuple(args.imgsz), epochs=args.epochs, out=out, batch=args.batch,
-                crop=tuple(args.crop) if args.crop else None, optimizer=args.optimizer, lr0=args.lr0,
-                schedule=args.schedule, hyp=hyp, workers=args.workers, seed=args.seed, patience=args.patience,
-                val_images=args.val_images, val_every=args.val_every, threads=args.threads, provenance=prov)
-    _report(res)
+    kw = dict(imgsz=tuple(args.imgsz), epochs=args.epochs, out=out, batch=args.batch,
+              crop=tuple(args.crop) if args.crop else None, optimizer=args.optimizer, lr0=args.lr0,
+              schedule=args.schedule, hyp=hyp, seed=args.seed, provenance=prov, **_runtime(args))
+    return model, data, kw
+
+
+def run(args) -> int:
+    from models import distributed as dd
+
+    world = dd.world_from_env()
+    if args.nproc is not None and dd.under_launcher():
+        raise UserError("--nproc starts torchrun itself; under torchrun leave it out (its --nproc-per-node sets the "
+                        "processes)")
+    dev = dd.resolve_device(args.device)
+    dd.resolve_amp(args.amp, dev)
+    nproc = 1 if args.nproc is None else args.nproc
+    dd.check_nproc(nproc, dev)
+    check_sync_bn(args.sync_bn, max(nproc, world.world_size), dev)
+    if args.batch <= 0:
+        raise UserError(f"--batch must be positive, got {args.batch}")
+    if nproc > 1:
+        # Check here what can be checked without the images, so that a mistake is one line
+        # before any process starts; then the same command runs in each of torchrun's workers.
+        if args.resume:
+            _, st, _ = _resume_point(Path(args.out), args.epochs)
+            data, imgsz = load_data_config(st["args"]["data"]["yaml"]), st["args"]["imgsz"]
+        else:
+            model, data, kw = _prepare(args)
+            imgsz = _check_settings(model, data, imgsz=kw["imgsz"], crop=kw["crop"], epochs=kw["epochs"],
+                                    optimizer=kw["optimizer"], lr0=kw["lr0"], schedule=kw["schedule"], hyp=kw["hyp"])[0]
+        # the labels and image headers, as each worker will open them
+        YoloDataset.from_config(data, "train", tuple(imgsz))
+        YoloDataset(data.images("val")[: args.val_images or None], data.nc, tuple(imgsz), source=f"{data.yaml_path} [val]")
+        return dd.launch(nproc, module_argv(args), threads=args.threads)
+    if not world.main:  # logs from rank 0 only (warnings and errors from all)
+        logging.getLogger().setLevel(logging.WARNING)
+    if args.resume:
+        res = resume(Path(args.out), epochs=args.epochs, **_runtime(args))
+    else:
+        model, data, kw = _prepare(args)
+        res = train(model, data, **kw)
+    if world.main:
+        _report(res)
     return 0
 
 
-def resume(out, epochs: int | None = None, **kw) -> TrainResult:
-    """Continue the run in ``out`` from its last.pt (optionally to a larger total of ``epochs``).
+def module_argv(args) -> list[str]:
+    """The flags of ``args`` for ``python -m models.train`` (all but --nproc), as parsed values."""
+    p = argparse.ArgumentParser(add_help=False)
+    add_arguments(p)
+    argv: list[str] = []
+    for a in p._actions:
+        if not a.option_strings or a.dest == "nproc":
+            continue
+        v = getattr(args, a.dest, a.default)
+        if v is None or v == a.default:
+            continue
+        flag = a.option_strings[0]
+        if isinstance(a, argparse.BooleanOptionalAction):
+            argv.append(flag if v else "--no-" + flag[2:])
+        elif a.nargs == 0:  # store_true
+            argv.append(flag)
+        elif isinstance(v, (list, tuple)):
+            argv += [flag, *(str(x) for x in v)]
+        else:
+            argv += [flag, str(v)]
+    return argv
 
-    ``kw`` may set workers, patience, val_images, val_every, threads, progress; everything else
-    (data, sizes, optimizer, hyperparameters, seed) comes from the run itself.
-    """
+
+def _resume_point(out: Path, epochs: int | None):
+    """(checkpoint, train state, new total epochs) of the run in ``out``, or a UserError."""
     import models
 
-    out = Path(out)
     last = out / "last.pt"
     if not last.is_file():
         raise UserError(f"{out}: no run to resume (last.pt missing); start one without --resume")
@@ -527,14 +695,32 @@ def resume(out, epochs: int | None = None, **kw) -> TrainResult:
     if not isinstance(st, dict) or "optimizer" not in st:
         raise UserError(f"{last}: holds no training state (not written by edge-models train); fine-tune it with "
                         f"--weights instead")
-    a = st["args"]
-    epochs = int(epochs or a["epochs"])
+    epochs = int(epochs or st["args"]["epochs"])
     if st["epoch"] + 1 >= epochs:
         raise UserError(f"{out}: already trained {st['epoch'] + 1} epochs; pass a larger --epochs to train longer")
+    return ck, st, epochs
+
+
+def resume(out, epochs: int | None = None, **kw) -> TrainResult:
+    """Continue the run in ``out`` from its last.pt (optionally to a larger total of ``epochs``).
+
+    ``kw`` may set workers, patience, val_images, val_every, threads, progress, device, amp,
+    channels_last, sync_bn; everything else (data, sizes, optimizer, hyperparameters, seed)
+    comes from the run itself. Under torchrun every rank loads the same last.pt.
+    """
+    from models import distributed as dd
+
+    out = Path(out)
+    ck, st, epochs = _resume_point(out, epochs)
+    a = st["args"]
     prov = {k: a[k] for k in ("parent", "cfg") if k in a}
     data = load_data_config(a["data"]["yaml"])
     if data.sha256 != a["data"]["sha256"]:
         log.warning("%s changed since the run started (sha256 differs); resuming with the new file", data.yaml_path)
+    was, now = int(a.get("world_size", 1)), dd.world_from_env().world_size
+    if was != now:
+        log.warning("%s was trained with %d process(es) and resumes with %d: the global batch changes from %d to %d "
+                    "images (not the same as an uninterrupted run)", out, was, now, was * a["batch"], now * a["batch"])
     return train(ck.model, data, imgsz=tuple(a["imgsz"]), epochs=epochs, out=out, batch=a["batch"],
                  crop=a["crop"], optimizer=a["optimizer"], lr0=a["lr0"], schedule=a["schedule"], hyp=Hyp(**a["hyp"]),
                  seed=a["seed"], provenance=prov, _resume_state=st, **kw)
@@ -558,3 +744,16 @@ def _report(res: TrainResult) -> None:
     print(f"best epoch {res.best_epoch}: fitness {res.best_fitness:.4f}; checkpoints in {res.out} "
           f"(best.pt, last.pt), metrics in {res.out / RESULTS_FILE}" + (", thresholds in eval.json" if
                                                                             res.final_eval else ""))
+
+
+if __name__ == "__main__":
+    # ``torchrun --nproc-per-node N -m models.train ARGS``: each worker runs ``edge-models train ARGS``
+    # (``edge-models train --nproc N ARGS`` starts exactly this).
+    from models.cli import main as _cli
+    from models.distributed import report_user_error
+
+    sys.argv[0] = "edge-models"
+    _rc = _cli(["train", *sys.argv[1:]])
+    if _rc == 2:
+        report_user_error()
+    sys.exit(_rc)
