@@ -3,21 +3,26 @@
 The paper's range source: transform the LiDAR points into the camera frame in which the object
 was detected, project them to pixels, keep those inside the bounding box and take their mean
 distance in the camera frame. Here one numba kernel (``nogil``, one thread) does it for all
-cameras at once, in one pass over the scan, chunk by chunk (4096 points, kept in L1/L2):
+cameras at once, in one pass over the scan, chunk by chunk (4096 points, kept in L1/L2), every
+loop over points vectorized:
 
-1. cull, vectorized over the chunk's points, in float32: a copy to structure-of-arrays, then per
-   camera the rotation and translation ``T_camera_lidar``, ``z > z_min`` and a frustum test (the
-   half-spaces ``x >= x_lo z``... of the image's field of view on the normalized plane, widened by
-   a margin, so no division) set one flag bit per camera. Non-finite points and points nearer
-   than ``min_range_m`` to the LiDAR are dropped here and counted.
-2. project, per camera, over runs of 16-point blocks with any flag (a scan's points come in
-   azimuth order, so a camera's points form long runs), vectorized, in float64: the exact
-   transform, the camera's distortion (pinhole radial-tangential or equidistant fisheye, from
-   ``params_array()``), the fold cull (``r < max_radius``, see calib) and the in-image test; the
-   range is ``|P_camera|``.
-3. gather: a 32-pixel cell grid per camera lists the boxes over each cell, so a seen point is
-   tested only against the few boxes of its cell; (box, range) pairs are appended.
-4. estimate, per box, on its ranges (a counting sort makes them contiguous).
+1. load: the chunk to structure-of-arrays float32; non-finite points and points nearer than
+   ``min_range_m`` to the LiDAR are dropped here and counted.
+2. sector cull: each point's azimuth around the LiDAR's z axis (a "diamond angle", no
+   trigonometry) against each camera's azimuth sector (its frustum's, widened by the parallax
+   between camera and LiDAR at 1.5 m and more; nearer points go to every camera) sets one flag
+   bit per camera; a scan's points come in azimuth order, so a camera's points form long runs of
+   16-point blocks.
+3. project, per camera, over those runs: pinhole cameras in float32 with a proven error bound E
+   (``_fast_bounds``; ~0.01 px on the D455 rig): a point is surely seen, surely not, or (within E
+   of an image edge, of the near plane or of the fold radius ``max_radius``, calib) undecided,
+   and then projected again in float64. Fisheye cameras (and pinholes the bound does not suit)
+   are projected in float64 throughout (``_point64``: the camera's distortion from
+   ``params_array()``). Each point keeps its pixel as an interval [u - E, u + E].
+4. boxes: per box, the 256-point sub-runs whose rectangle of seen pixels it overlaps are tested
+   against it, vectorized (in / out / undecided: the interval straddles an edge, then the float64
+   pixel decides); members append their float64 squared range ``|P_camera|^2`` as one segment.
+5. estimate, per box, on its ranges (the segments gathered, square roots taken).
 
 Results equal a float64 numpy reference built from ``cv2.projectPoints`` (tests/edge/test_lidar_range.py).
 
@@ -53,7 +58,8 @@ ESTIMATORS = ("mean", "median", "percentile", "mode", "cluster")
 _EST_ID = {name: i for i, name in enumerate(ESTIMATORS)}
 
 _CHUNK = 4096
-_CELL = 32  # px, the box grid
+_BLOCK = 16  # stage 3 runs over blocks of this many points in which stage 2 flagged any
+_SUB = 256  # stage 4 tests boxes against sub-runs of this many points (a multiple of 8)
 _CULL_MARGIN = 0.02  # the float32 frustum is widened by this fraction of its span (plus 1e-3)
 
 
@@ -75,48 +81,112 @@ class RangeReport:
 # ---------------------------------------------------------------------------------------------
 # Estimators (numba; each takes the box's ranges in any order and returns (range, n_used, spread))
 # ---------------------------------------------------------------------------------------------
-@numba.njit(nogil=True, cache=True, error_model="numpy")
-def _mean_std(r, lo, hi, b, use_bins):
-    """Mean and std of r (optionally only where lo <= b < hi)."""
+@numba.njit(nogil=True, cache=True, error_model="numpy", fastmath={"reassoc"})
+def _sums(r, b, lo, hi, use_bins, m):
+    """(count, sum of r, sum of (r - m)^2) over r, optionally only where lo <= b < hi. Sums may be
+    reassociated (vectorized): the order changes the result by ~1e-16 relative."""
     n = 0
     s = 0.0
-    for k in range(r.shape[0]):
-        if not use_bins or (b[k] >= lo and b[k] < hi):
-            s += r[k]
-            n += 1
+    v = 0.0
+    if use_bins:
+        for k in range(r.shape[0]):
+            sel = (b[k] >= lo) & (b[k] < hi)
+            x = r[k]
+            d = x - m
+            n += np.int64(sel)
+            s += x if sel else 0.0
+            v += d * d if sel else 0.0
+    else:
+        for k in range(r.shape[0]):
+            x = r[k]
+            d = x - m
+            s += x
+            v += d * d
+        n = r.shape[0]
+    return n, s, v
+
+
+@numba.njit(nogil=True, cache=True, error_model="numpy")
+def _min_max(r):
+    """Smallest and largest of r (finite values)."""
+    n = r.shape[0]
+    lo0 = lo1 = lo2 = lo3 = hi0 = hi1 = hi2 = hi3 = r[0]
+    n4 = n - n % 4
+    for k in range(0, n4, 4):  # four chains: the loop is latency-bound otherwise
+        a, b, c, d = r[k], r[k + 1], r[k + 2], r[k + 3]
+        lo0 = a if a < lo0 else lo0
+        lo1 = b if b < lo1 else lo1
+        lo2 = c if c < lo2 else lo2
+        lo3 = d if d < lo3 else lo3
+        hi0 = a if a > hi0 else hi0
+        hi1 = b if b > hi1 else hi1
+        hi2 = c if c > hi2 else hi2
+        hi3 = d if d > hi3 else hi3
+    for k in range(n4, n):
+        x = r[k]
+        lo0 = x if x < lo0 else lo0
+        hi0 = x if x > hi0 else hi0
+    return min(min(lo0, lo1), min(lo2, lo3)), max(max(hi0, hi1), max(hi2, hi3))
+
+
+@numba.njit(nogil=True, cache=True, error_model="numpy")
+def _mean_std(r, lo, hi, b, use_bins):
+    """Mean and std of r (optionally only where lo <= b < hi): two passes, as numpy."""
+    n, s, _ = _sums(r, b, lo, hi, use_bins, 0.0)
     if n == 0:
         return np.nan, 0, np.nan
     m = s / n
-    v = 0.0
-    for k in range(r.shape[0]):
-        if not use_bins or (b[k] >= lo and b[k] < hi):
-            d = r[k] - m
-            v += d * d
+    _, _, v = _sums(r, b, lo, hi, use_bins, m)
     return m, n, math.sqrt(v / n)
 
 
 @numba.njit(nogil=True, cache=True, error_model="numpy")
-def _estimate(r, est, pct, bin_m, window, frac, min_pts):
+def _estimate(r, est, pct, bin_m, window, frac, min_pts, bins, hist):
+    """One box: (range, n_used, spread). bins (>= n int32) and hist (int64) are work buffers; a
+    larger hist is allocated when the box's span needs one."""
     n = r.shape[0]
-    dummy = np.empty(0, np.int64)
     if n == 0:
         return np.nan, 0, np.nan
     if est == 0:  # mean
-        return _mean_std(r, 0, 0, dummy, False)
+        return _mean_std(r, 0, 0, bins, False)
     if est == 1 or est == 2:  # median / percentile: all points used
-        m, cnt, sd = _mean_std(r, 0, 0, dummy, False)
+        m, cnt, sd = _mean_std(r, 0, 0, bins, False)
         q = np.median(r) if est == 1 else np.percentile(r, pct)
         return q, n, sd
-    # Window estimators on a histogram of bin_m bins starting at the nearest point.
-    rmin = r.min()
-    b = np.empty(n, np.int64)
-    nb = 0
+    # Window estimators on a histogram of bin_m bins starting at the nearest point:
+    # bin = floor((r - rmin) / bin_m), as int32 (x >= 0, so truncation is floor).
+    rmin, rmax = _min_max(r)
+    top = (rmax - rmin) / bin_m  # the largest bin's value (the division is monotonic)
+    if not (top < 1e9):
+        return _estimate_wide(r, est, bin_m, window, frac, min_pts)
+    nb = np.int64(top) + 1
+    b = bins[:n]
     for k in range(n):
-        b[k] = np.int64(math.floor((r[k] - rmin) / bin_m))
-        nb = max(nb, b[k] + 1)
-    hist = np.zeros(nb + window, np.int64)
-    for k in range(n):
+        b[k] = np.int32((r[k] - rmin) / bin_m)
+    # Four interleaved histograms: consecutive points often share a bin, and one counter would
+    # make every increment wait for the previous one.
+    stride = nb + window
+    if hist.shape[0] < 4 * stride:
+        hist = np.zeros(4 * stride, np.int64)
+    else:
+        hist[: 4 * stride] = 0
+    n4 = n - n % 4
+    for k in range(0, n4, 4):
         hist[b[k]] += 1
+        hist[stride + b[k + 1]] += 1
+        hist[2 * stride + b[k + 2]] += 1
+        hist[3 * stride + b[k + 3]] += 1
+    for k in range(n4, n):
+        hist[b[k]] += 1
+    for q in range(stride):
+        hist[q] += hist[stride + q] + hist[2 * stride + q] + hist[3 * stride + q]
+    start = _pick_window(hist, nb, n, est, window, frac, min_pts)
+    return _mean_std(r, start, start + window, b, True)
+
+
+@numba.njit(nogil=True, cache=True, error_model="numpy")
+def _pick_window(hist, nb, n, est, window, frac, min_pts):
+    """The window's first bin from the histogram (hist[nb:nb + window] are zeros)."""
     # win[s] = points in bins s .. s+window-1, for s in 0 .. nb-1.
     win = np.zeros(nb, np.int64)
     acc = 0
@@ -140,6 +210,23 @@ def _estimate(r, est, pct, bin_m, window, frac, min_pts):
         for s in range(nb):
             if win[s] > win[start]:
                 start = s
+    return start
+
+
+@numba.njit(nogil=True, cache=True, error_model="numpy")
+def _estimate_wide(r, est, bin_m, window, frac, min_pts):
+    """The window estimators for a box whose points span more than 1e9 bins (int64 bins)."""
+    n = r.shape[0]
+    rmin = r.min()
+    b = np.empty(n, np.int64)
+    nb = 0
+    for k in range(n):
+        b[k] = np.int64(math.floor((r[k] - rmin) / bin_m))
+        nb = max(nb, b[k] + 1)
+    hist = np.zeros(nb + window, np.int64)
+    for k in range(n):
+        hist[b[k]] += 1
+    start = _pick_window(hist, nb, n, est, window, frac, min_pts)
     return _mean_std(r, start, start + window, b, True)
 
 
@@ -149,297 +236,520 @@ def estimate_range(ranges, estimator: str = "cluster", *, percentile: float = 20
     r = np.ascontiguousarray(ranges, dtype=np.float64).reshape(-1)
     r = r[np.isfinite(r)]
     return _estimate(r, _EST_ID[estimator], float(percentile), float(bin_m), int(window_bins),
-                     float(cluster_frac), int(cluster_min))
+                     float(cluster_frac), int(cluster_min), np.empty(r.shape[0], np.int32), np.zeros(64, np.int64))
 
 
 # ---------------------------------------------------------------------------------------------
 # The kernel
 # ---------------------------------------------------------------------------------------------
+_F32 = np.float32
+_EPS32 = 2.0**-24  # unit roundoff of float32 (round to nearest)
+
+# Layout of a camera's float32 row in ``fast`` (RangeFinder._fast).
+_F_R, _F_T = 0, 9  # rotation (row-major) and translation of T_camera_lidar
+# the widened frustum (centre and half-width of x/z, then of y/z) and its z limit
+_F_XLO, _F_XHI, _F_YLO, _F_YHI, _F_ZC = 12, 13, 14, 15, 16
+_F_FX, _F_FY, _F_CX, _F_CY, _F_K1, _F_K2, _F_P1, _F_P2, _F_K3 = 17, 18, 19, 20, 21, 22, 23, 24, 25
+_F_A, _F_B, _F_AR, _F_BR, _F_CZ = 26, 27, 28, 29, 30  # the error bound (see _fast_bounds)
+_F_ZLO, _F_ZHI, _F_R2LO, _F_R2HI, _F_UHI, _F_VHI = 31, 32, 33, 34, 35, 36  # z_min, r2max rounded; image centre
+_NF = 37
+
+
+@numba.njit(nogil=True, cache=True, error_model="numpy", inline="always")
+def _point64(x, y, z, ex, kind, intr, width, height, r2max, zmin):
+    """The exact float64 projection of one point (float32 coordinates): (seen, u, v, squared range).
+
+    The definition of "seen" and of the pixel (u, v) every fast path must reproduce."""
+    X = ex[0] * x + ex[1] * y + ex[2] * z + ex[9]
+    Y = ex[3] * x + ex[4] * y + ex[5] * z + ex[10]
+    Z = ex[6] * x + ex[7] * y + ex[8] * z + ex[11]
+    fx, fy, cx, cy = intr[0], intr[1], intr[2], intr[3]
+    d0, d1, d2, d3, d4 = intr[4], intr[5], intr[6], intr[7], intr[8]
+    iz = 1.0 / Z
+    xn = X * iz
+    yn = Y * iz
+    r2 = xn * xn + yn * yn
+    if kind == 0:  # pinhole, radial-tangential k1 k2 p1 p2 k3 (as calib and cv2.projectPoints)
+        radial = 1.0 + r2 * (d0 + r2 * (d1 + r2 * d4))
+        xd = xn * radial + 2.0 * d2 * xn * yn + d3 * (r2 + 2.0 * xn * xn)
+        yd = yn * radial + d2 * (r2 + 2.0 * yn * yn) + 2.0 * d3 * xn * yn
+    else:  # equidistant fisheye k1..k4 (as calib and cv2.fisheye.projectPoints)
+        r = math.sqrt(r2)
+        th = math.atan(r)
+        t2_ = th * th
+        thd = th * (1.0 + t2_ * (d0 + t2_ * (d1 + t2_ * (d2 + t2_ * d3))))
+        scale = thd / r if r > 1e-12 else 1.0
+        xd = xn * scale
+        yd = yn * scale
+    u = fx * xd + cx
+    v = fy * yd + cy
+    seen = (Z > zmin) & (r2 < r2max) & (u >= -0.5) & (u < width - 0.5) & (v >= -0.5) & (v < height - 0.5)
+    return seen, u, v, X * X + Y * Y + Z * Z
+
+
 @numba.njit(nogil=True, cache=True, error_model="numpy")
-def _cull_chunk(pts, i0, n, cull, ncam, min_r2, mask, xb, yb, zb):
-    """Stage 1 for points i0..i0+n: bit 0 of mask[k]: finite and far enough; bit c+1: camera c
-    may see it. The chunk is first copied to structure-of-arrays so every loop vectorizes."""
+def _load_chunk(flat, i0, n, min_r2, xs, ys, zs):
+    """Stage 1: points i0..i0+n of the flat (N*3) scan to structure-of-arrays float32.
+
+    Non-finite points and points nearer than min_r2 get x = NaN (so no later test passes) and are
+    counted."""
     nonfinite = np.int32(0)
     near = np.int32(0)
-    inf = np.float32(np.inf)
+    inf = _F32(np.inf)
+    nan = _F32(np.nan)
+    src = flat[3 * i0 : 3 * (i0 + n)]
     for k in range(n):
-        x = np.float32(pts[i0 + k, 0])
-        y = np.float32(pts[i0 + k, 1])
-        z = np.float32(pts[i0 + k, 2])
-        xb[k] = x
-        yb[k] = y
-        zb[k] = z
+        x = src[3 * k]
+        y = src[3 * k + 1]
+        z = src[3 * k + 2]
         r2 = x * x + y * y + z * z  # NaN or inf for a non-finite point (or one beyond 1e19 m)
-        nonfinite = np.int32(nonfinite + np.int32(not (r2 < inf)))
+        fin = r2 < inf
+        nonfinite = np.int32(nonfinite + np.int32(not fin))
         near = np.int32(near + np.int32(r2 < min_r2))
-        valid = (r2 >= min_r2) & (r2 < inf)
-        mask[k] = np.int32(valid)
-        xb[k] = x if valid else np.float32(np.nan)  # so the exact stage never sees it either
-    for c in range(ncam):
-        p = cull[c]
-        r00, r01, r02, r10, r11, r12 = p[0], p[1], p[2], p[3], p[4], p[5]
-        r20, r21, r22, t0, t1, t2 = p[6], p[7], p[8], p[9], p[10], p[11]
-        xlo, xhi, ylo, yhi, zmin = p[12], p[13], p[14], p[15], p[16]
-        bit = np.int32(2 << c)
-        for k in range(n):
-            x = xb[k]
-            y = yb[k]
-            z = zb[k]
-            Z = r20 * x + r21 * y + r22 * z + t2
-            X = r00 * x + r01 * y + r02 * z + t0
-            Y = r10 * x + r11 * y + r12 * z + t1
-            ok = (Z > zmin) & (X >= xlo * Z) & (X <= xhi * Z) & (Y >= ylo * Z) & (Y <= yhi * Z)
-            mask[k] = mask[k] | (np.int32(ok) * bit)
+        xs[k] = x if fin & (r2 >= min_r2) else nan
+        ys[k] = y
+        zs[k] = z
     return nonfinite, near
 
 
 @numba.njit(nogil=True, cache=True, error_model="numpy")
-def _project_list(xs, ys, zs, n, ex, kind, intr, width, height, r2max, zmin, u_out, v_out, rng_out, cell_out, ncx, unseen_cell):
-    """Stage 2 for one camera: exact float64 projection of its n listed points.
+def _prep_chunk(xs, ys, zs, n, t_max, rho2_min, ss, az):
+    """ss = |x| + |y| + |z| + t_max (the scale of the float32 rounding errors) and az, the azimuth
+    around the LiDAR's z axis as a "diamond angle" (monotonic in the angle, in [0, 4), no
+    trigonometry); -100 for points nearer the axis than rho_min (every camera tests them), NaN
+    for invalid points."""
+    zero = _F32(0.0)
+    two = _F32(2.0)
+    four = _F32(4.0)
+    all_cams = _F32(-100.0)
+    for k in range(n):
+        x = xs[k]
+        y = ys[k]
+        ax = abs(x)
+        ay = abs(y)
+        ss[k] = ax + ay + abs(zs[k]) + t_max
+        t = y / (ax + ay)
+        p = (t if y >= zero else four + t) if x >= zero else two - t
+        az[k] = all_cams if x * x + y * y < rho2_min else p
 
-    Writes u, v (calib pixels), the squared range (the square root is taken only for in-box points)
-    and the box-grid cell; rng_out is NaN and cell_out ``unseen_cell`` where the point is not seen.
-    Returns the number of points seen.
-    """
-    inv_cell = 1.0 / _CELL
-    n_seen = np.int32(0)
-    r00, r01, r02, r10, r11, r12 = ex[0], ex[1], ex[2], ex[3], ex[4], ex[5]
-    r20, r21, r22, t0, t1, t2 = ex[6], ex[7], ex[8], ex[9], ex[10], ex[11]
-    fx, fy, cx, cy = intr[0], intr[1], intr[2], intr[3]
-    d0, d1, d2, d3, d4 = intr[4], intr[5], intr[6], intr[7], intr[8]
-    ulo, uhi, vlo, vhi = -0.5, width - 0.5, -0.5, height - 0.5
-    if kind == 0:  # pinhole, radial-tangential k1 k2 p1 p2 k3 (as calib and cv2.projectPoints)
+
+@numba.njit(nogil=True, cache=True, error_model="numpy")
+def _sector_flags(az, n, sect, fl):
+    """Stage 2: bit c of fl[k] if camera c may see point k: its azimuth lies in lo .. lo + width
+    (mod 4; _sector), or it is near the axis (az = -100: d < 0 always passes)."""
+    zero = _F32(0.0)
+    four = _F32(4.0)
+    for k in range(n):
+        fl[k] = np.uint8(0)
+    for c in range(sect.shape[0]):
+        lo = sect[c, 0]
+        width = sect[c, 1]
+        bit = np.uint8(1 << c)
         for k in range(n):
-            x = np.float64(xs[k])
-            y = np.float64(ys[k])
-            z = np.float64(zs[k])
-            X = r00 * x + r01 * y + r02 * z + t0
-            Y = r10 * x + r11 * y + r12 * z + t1
-            Z = r20 * x + r21 * y + r22 * z + t2
-            iz = 1.0 / Z
-            xn = X * iz
-            yn = Y * iz
-            r2 = xn * xn + yn * yn
-            radial = 1.0 + r2 * (d0 + r2 * (d1 + r2 * d4))
-            xd = xn * radial + 2.0 * d2 * xn * yn + d3 * (r2 + 2.0 * xn * xn)
-            yd = yn * radial + d2 * (r2 + 2.0 * yn * yn) + 2.0 * d3 * xn * yn
-            u = fx * xd + cx
-            v = fy * yd + cy
-            seen = (Z > zmin) & (r2 < r2max) & (u >= ulo) & (u < uhi) & (v >= vlo) & (v < vhi)
-            u_out[k] = u
-            v_out[k] = v
-            rr2 = X * X + Y * Y + Z * Z
-            rng_out[k] = rr2 if seen else np.nan
-            q = np.int32((v + 0.5) * inv_cell) * np.int32(ncx) + np.int32((u + 0.5) * inv_cell)
-            cell_out[k] = q if seen else np.int32(unseen_cell)
-            n_seen = np.int32(n_seen + np.int32(seen))
-    else:  # equidistant fisheye k1..k4 (as calib and cv2.fisheye.projectPoints)
-        for k in range(n):
-            x = np.float64(xs[k])
-            y = np.float64(ys[k])
-            z = np.float64(zs[k])
-            X = r00 * x + r01 * y + r02 * z + t0
-            Y = r10 * x + r11 * y + r12 * z + t1
-            Z = r20 * x + r21 * y + r22 * z + t2
-            iz = 1.0 / Z
-            xn = X * iz
-            yn = Y * iz
-            r2 = xn * xn + yn * yn
-            r = math.sqrt(r2)
-            th = math.atan(r)
-            t2_ = th * th
-            thd = th * (1.0 + t2_ * (d0 + t2_ * (d1 + t2_ * (d2 + t2_ * d3))))
-            scale = thd / r if r > 1e-12 else 1.0
-            u = fx * (xn * scale) + cx
-            v = fy * (yn * scale) + cy
-            seen = (Z > zmin) & (r2 < r2max) & (u >= ulo) & (u < uhi) & (v >= vlo) & (v < vhi)
-            u_out[k] = u
-            v_out[k] = v
-            rr2 = X * X + Y * Y + Z * Z
-            rng_out[k] = rr2 if seen else np.nan
-            q = np.int32((v + 0.5) * inv_cell) * np.int32(ncx) + np.int32((u + 0.5) * inv_cell)
-            cell_out[k] = q if seen else np.int32(unseen_cell)
-            n_seen = np.int32(n_seen + np.int32(seen))
+            d = az[k] - lo
+            d = d + four if d < zero else d
+            fl[k] = fl[k] | (np.uint8(d <= width) * bit)
+
+
+@numba.njit(nogil=True, cache=True, error_model="numpy")
+def _block_flags(fl, nblk, blk):
+    """The OR of each 16-point block's flags (fl's length is a multiple of 16)."""
+    w = fl.view(np.uint64)
+    for b in range(nblk):
+        a = w[2 * b] | w[2 * b + 1]
+        a |= a >> np.uint64(32)
+        a |= a >> np.uint64(16)
+        a |= a >> np.uint64(8)
+        blk[b] = np.uint8(a & np.uint64(0xFF))
+
+
+@numba.njit(nogil=True, cache=True, error_model="numpy", fastmath={"contract"})
+def _project_fast(xs, ys, zs, ss, s, e, p, ul, uh, vl, vh, st):
+    """Stage 3 for points s..e, float32 with a proven error bound (pinhole cameras; _fast_bounds).
+
+    Per point: the cull's frustum test on the normalized plane (outside: not seen), the
+    projection (u, v) and its bound E (px) on |u - u64| and |v - v64| (and the same bounds for z
+    and r^2), stored as the interval [ul, uh] x [vl, vh] of the continuous-frame pixel
+    (u + 0.5, v + 0.5). st = 1: surely seen; 2: the bound cannot decide (within E of an image
+    edge, of the near plane or of the fold radius): the float64 path decides; 0: surely not seen.
+    Contracting a * b + c into one rounding only tightens the bound. Returns the number of surely
+    seen points."""
+    r00, r01, r02, r10, r11, r12 = p[0], p[1], p[2], p[3], p[4], p[5]
+    r20, r21, r22, t0, t1, t2 = p[6], p[7], p[8], p[9], p[10], p[11]
+    fcx, fhx, fcy, fhy, zc = p[_F_XLO], p[_F_XHI], p[_F_YLO], p[_F_YHI], p[_F_ZC]
+    fx, fy, cx, cy = p[_F_FX], p[_F_FY], p[_F_CX], p[_F_CY]
+    k1, k2, p1, p2, k3 = p[_F_K1], p[_F_K2], p[_F_P1], p[_F_P2], p[_F_K3]
+    A, B, Ar, Br, cz = p[_F_A], p[_F_B], p[_F_AR], p[_F_BR], p[_F_CZ]
+    zlo, zhi, r2lo, r2hi, iu, iv = p[_F_ZLO], p[_F_ZHI], p[_F_R2LO], p[_F_R2HI], p[_F_UHI], p[_F_VHI]
+    hu = iu + _F32(0.5)
+    hv = iv + _F32(0.5)
+    one = _F32(1.0)
+    two = _F32(2.0)
+    half = _F32(0.5)
+    n_sure = np.int32(0)
+    for k in range(np.uint64(s), np.uint64(e)):  # unsigned: no negative-index handling
+        x = xs[k]
+        y = ys[k]
+        z = zs[k]
+        X = r00 * x + r01 * y + r02 * z + t0
+        Y = r10 * x + r11 * y + r12 * z + t1
+        Z = r20 * x + r21 * y + r22 * z + t2
+        iz = one / Z
+        xn = X * iz
+        yn = Y * iz
+        inF = (Z > zc) & (abs(xn - fcx) <= fhx) & (abs(yn - fcy) <= fhy)
+        r2 = xn * xn + yn * yn
+        rad = one + r2 * (k1 + r2 * (k2 + r2 * k3))
+        xd = xn * rad + two * p1 * xn * yn + p2 * (r2 + two * xn * xn)
+        yd = yn * rad + p1 * (r2 + two * yn * yn) + two * p2 * xn * yn
+        u = fx * xd + cx
+        v = fy * yd + cy
+        s_ = ss[k]
+        w = s_ * iz
+        E = A * w + B
+        eZ = cz * s_
+        eR = Ar * w + Br
+        # Distance outside the image (< 0 inside): u in [-0.5, W - 0.5), v likewise.
+        dimg = max(abs(u - iu) - hu, abs(v - iv) - hv)
+        sure = inF & (Z - eZ > zhi) & (r2 + eR < r2lo) & (dimg < -E)
+        out = (~inF) | (Z + eZ <= zlo) | (r2 - eR >= r2hi) | (dimg > E)
+        uc = u + half
+        vc = v + half
+        ul[k] = uc - E
+        uh[k] = uc + E
+        vl[k] = vc - E
+        vh[k] = vc + E
+        st[k] = np.uint8(sure) | (np.uint8(not (sure | out)) << np.uint8(1))
+        n_sure = np.int32(n_sure + np.int32(sure))
+    return n_sure
+
+
+@numba.njit(nogil=True, cache=True, error_model="numpy")
+def _project_exact(xs, ys, zs, s, e, ex, kind, intr, width, height, r2max, zmin, e32, ul, uh, vl, vh, st):
+    """Stage 3 for points s..e, exact float64 (fisheye cameras, and pinholes the float32 bound
+    does not suit). st = 1 for seen points, else 0; [ul, uh] x [vl, vh]: the float64 pixel
+    rounded to float32, +- e32 (which covers that rounding). Returns the points seen."""
+    n_seen = 0
+    for k in range(np.uint64(s), np.uint64(e)):  # unsigned: no negative-index handling
+        seen, u, v, _ = _point64(np.float64(xs[k]), np.float64(ys[k]), np.float64(zs[k]), ex, kind, intr,
+                                 width, height, r2max, zmin)
+        uc = _F32(u + 0.5)
+        vc = _F32(v + 0.5)
+        ul[k] = uc - e32
+        uh[k] = uc + e32
+        vl[k] = vc - e32
+        vh[k] = vc + e32
+        st[k] = np.uint8(seen)
+        n_seen += np.int64(seen)
     return n_seen
 
 
 @numba.njit(nogil=True, cache=True, error_model="numpy")
-def _grid_cells(boxes, b, width, height, cell, ncx, ncy):
-    """Cell range (cx0, cx1, cy0, cy1) covered by box b (continuous frame); cx1 < cx0 if none."""
-    x1, y1, x2, y2 = boxes[b, 0], boxes[b, 1], boxes[b, 2], boxes[b, 3]
-    if not (x1 < x2 and y1 < y2) or x2 <= 0.0 or y2 <= 0.0 or x1 >= width or y1 >= height:
-        return 0, -1, 0, -1  # NaN, empty or outside: no points
-    cx0 = int(max(x1, 0.0) // cell)
-    cx1 = min(int(min(x2, width) // cell), ncx - 1)
-    cy0 = int(max(y1, 0.0) // cell)
-    cy1 = min(int(min(y2, height) // cell), ncy - 1)
-    return cx0, cx1, cy0, cy1
+def _sub_rects(ul, uh, vl, vh, st, s, e, rects):
+    """rects[i] = integer bounds (x0, x1, y0, y1) around the pixel intervals of the surely seen
+    points (st = 1) of the i-th _SUB points from s (empty: x0 > x1). Truncation rounds towards
+    zero and the intervals lie above -1, so -1 / +1 keeps the bounds outside."""
+    big = np.int32(1 << 30)
+    nbig = np.int32(-(1 << 30))
+    one = np.int32(1)
+    for i in range((e - s + _SUB - 1) // _SUB):
+        x0 = big
+        y0 = big
+        x1 = nbig
+        y1 = nbig
+        for k in range(np.uint64(s + i * _SUB), np.uint64(min(s + i * _SUB + _SUB, e))):
+            sure = st[k] == 1
+            x0 = min(x0, np.int32(np.int32(ul[k]) - one) if sure else big)
+            x1 = max(x1, np.int32(np.int32(uh[k]) + one) if sure else nbig)
+            y0 = min(y0, np.int32(np.int32(vl[k]) - one) if sure else big)
+            y1 = max(y1, np.int32(np.int32(vh[k]) + one) if sure else nbig)
+        rects[i, 0] = x0
+        rects[i, 1] = x1
+        rects[i, 2] = y0
+        rects[i, 3] = y1
 
 
 @numba.njit(nogil=True, cache=True, error_model="numpy")
-def _build_grid(boxes, b0, b1, width, height, cell, ncx, ncy):
-    """CSR lists of the boxes b0..b1 over each grid cell: (cell_start (ncell+1,), cell_boxes)."""
-    ncell = ncx * ncy
-    cnt = np.zeros(ncell, np.int64)
-    for b in range(b0, b1):
-        cx0, cx1, cy0, cy1 = _grid_cells(boxes, b, width, height, cell, ncx, ncy)
-        for gy in range(cy0, cy1 + 1):
-            for gx in range(cx0, cx1 + 1):
-                cnt[gy * ncx + gx] += 1
-    cell_start = np.empty(ncell + 1, np.int64)
-    acc = 0
-    for q in range(ncell):
-        cell_start[q] = acc
-        acc += cnt[q]
-        cnt[q] = cell_start[q]
-    cell_start[ncell] = acc
-    cell_boxes = np.empty(max(acc, 1), np.int64)
-    for b in range(b0, b1):
-        cx0, cx1, cy0, cy1 = _grid_cells(boxes, b, width, height, cell, ncx, ncy)
-        for gy in range(cy0, cy1 + 1):
-            for gx in range(cx0, cx1 + 1):
-                q = gy * ncx + gx
-                cell_boxes[cnt[q]] = b
-                cnt[q] += 1
-    return cell_start, cell_boxes
+def _box_flags(ul, uh, vl, vh, st, s, e, bf, bi, flags):
+    """Box bi against points s..e, vectorized: flags[k - s] bit 0 = in the box (the point's whole
+    pixel interval is), bit 1 = undecided (the interval straddles an edge: the float64 pixel
+    decides). bf: each box's edges rounded to float32 up and down (_box_f32). Returns the OR of
+    the flags."""
+    x1u, x1d, x2u, x2d = bf[bi, 0], bf[bi, 1], bf[bi, 2], bf[bi, 3]
+    y1u, y1d, y2u, y2d = bf[bi, 4], bf[bi, 5], bf[bi, 6], bf[bi, 7]
+    acc = np.uint8(0)
+    for k in range(np.uint64(s), np.uint64(e)):  # unsigned: no negative-index handling
+        a = ul[k]
+        b = uh[k]
+        c = vl[k]
+        d = vh[k]
+        sure = st[k] == 1
+        inside = (a >= x1u) & (b < x2d) & (c >= y1u) & (d < y2d)
+        out = (b < x1d) | (a >= x2u) | (d < y1d) | (c >= y2u)
+        f_ = np.uint8(sure & inside) | (np.uint8(sure & ~(inside | out)) << np.uint8(1))
+        flags[k - np.uint64(s)] = f_
+        acc = np.uint8(acc | f_)
+    return acc
 
 
-_BLOCK = 16  # stage 2 runs over blocks of this many points in which stage 1 flagged any
+@numba.njit(nogil=True, cache=True, error_model="numpy", inline="always")
+def _range2(x, y, z, ex):
+    """Squared range in the camera frame, float64 (as _point64)."""
+    X = ex[0] * x + ex[1] * y + ex[2] * z + ex[9]
+    Y = ex[3] * x + ex[4] * y + ex[5] * z + ex[10]
+    Z = ex[6] * x + ex[7] * y + ex[8] * z + ex[11]
+    return X * X + Y * Y + Z * Z
 
 
 @numba.njit(nogil=True, cache=True, error_model="numpy")
-def _range_kernel(pts, cull, exact, kinds, intr, sizes, r2max, zmin, min_r2,
-                  boxes, box_start, est, pct, bin_m, window, frac, min_pts,
-                  mem_box, mem_rng, out_rng, out_used, out_in, out_spread, n_seen):
-    ncam = cull.shape[0]
-    npts = pts.shape[0]
+def _pixel64(x, y, z, ex, kind, intr, width, height, r2max, zmin):
+    """The exact float64 pixel (continuous frame), not inlined: callers compiled with contraction
+    still get _point64's uncontracted arithmetic."""
+    _, u, v, _ = _point64(x, y, z, ex, kind, intr, width, height, r2max, zmin)
+    return u + 0.5, v + 0.5
+
+
+_BYTE_INDEX = np.uint64(0x0001020304050607)  # (2**(8j) * this) >> 56 == j
+
+
+@numba.njit(nogil=True, cache=True, error_model="numpy", fastmath={"contract"})
+def _emit(flags, s, e, box, xs, ys, zs, ex, kind, intr, width, height, r2max, zmin, mem_rng, n_mem):
+    """Append the squared ranges of points s..e flagged in box (its float64 edges); undecided ones
+    (bit 1) take the float64 pixel. Words of 8 flags: all zero are skipped, the set bytes of the
+    others visited directly (lowest set bit, its byte by one multiplication). Ranges may use
+    fused multiply-adds (~1e-16 relative); the pixel test does not. Returns the new n_mem
+    (counting beyond the buffer, which then holds only what fits)."""
+    u64 = np.uint64
+    cap = u64(mem_rng.shape[0])
+    nm = u64(n_mem)
+    m = u64(e - s)
+    s_ = u64(s)
+    words = flags.view(np.uint64)
+    x1, y1, x2, y2 = box[0], box[1], box[2], box[3]
+    e00, e01, e02, e03, e04, e05 = ex[0], ex[1], ex[2], ex[3], ex[4], ex[5]
+    e06, e07, e08, e09, e10, e11 = ex[6], ex[7], ex[8], ex[9], ex[10], ex[11]
+    for wi in range(u64(0), (m + u64(7)) >> u64(3)):
+        bits = words[wi]
+        if bits == 0:
+            continue
+        k0 = s_ + (wi << u64(3))
+        if bits & u64(0x0202020202020202):  # an undecided point: byte by byte
+            for j in range(wi << u64(3), min((wi << u64(3)) + u64(8), m)):
+                f_ = flags[j]
+                if f_ == 0:
+                    continue
+                k = s_ + j
+                x = np.float64(xs[k])
+                y = np.float64(ys[k])
+                z = np.float64(zs[k])
+                if f_ & np.uint8(2):
+                    U, V = _pixel64(x, y, z, ex, kind, intr, width, height, r2max, zmin)
+                    if not ((U >= x1) & (U < x2) & (V >= y1) & (V < y2)):
+                        continue
+                if nm < cap:
+                    mem_rng[nm] = _range2(x, y, z, ex)
+                nm += u64(1)
+            continue
+        while bits:
+            low = bits & (~bits + u64(1))
+            bits ^= low
+            k = k0 + ((low * _BYTE_INDEX) >> u64(56))
+            x = np.float64(xs[k])
+            y = np.float64(ys[k])
+            z = np.float64(zs[k])
+            X = e00 * x + e01 * y + e02 * z + e09
+            Y = e03 * x + e04 * y + e05 * z + e10
+            Z = e06 * x + e07 * y + e08 * z + e11
+            if nm < cap:
+                mem_rng[nm] = X * X + Y * Y + Z * Z  # as _range2, with the transform in registers
+            nm += u64(1)
+    return np.int64(nm)
+
+
+@numba.njit(nogil=True, cache=True, error_model="numpy")
+def _undecided(st, s, e, xs, ys, zs, ex, kind, intr, width, height, r2max, zmin, boxes, b0, b1, mem_rng, n_mem,
+               seg, n_seg):
+    """Points s..e the bound could not decide (st = 2; s is a multiple of 8): the float64
+    projection decides whether each is seen, then every box of the camera exactly; each
+    membership is a segment of its own. Returns (n_mem, n_seg, points seen)."""
+    cap = mem_rng.shape[0]
+    seen_n = 0
+    words = st.view(np.uint64)
+    for wi in range(s >> 3, (e + 7) >> 3):
+        if words[wi] & np.uint64(0x0202020202020202) == 0:
+            continue
+        for k in range(max(wi << 3, s), min((wi << 3) + 8, e)):
+            if st[k] != 2:
+                continue
+            seen, U, V, r2 = _point64(np.float64(xs[k]), np.float64(ys[k]), np.float64(zs[k]), ex, kind, intr,
+                                      width, height, r2max, zmin)
+            if not seen:
+                continue
+            seen_n += 1
+            U += 0.5
+            V += 0.5
+            for b in range(b0, b1):
+                if (U >= boxes[b, 0]) & (U < boxes[b, 2]) & (V >= boxes[b, 1]) & (V < boxes[b, 3]):
+                    if n_mem < cap:
+                        mem_rng[n_mem] = r2
+                    if n_seg < seg.shape[0]:
+                        seg[n_seg, 0] = b
+                        seg[n_seg, 1] = n_mem
+                        seg[n_seg, 2] = 1
+                    n_mem += 1
+                    n_seg += 1
+    return n_mem, n_seg, seen_n
+
+
+@numba.njit(nogil=True, cache=True, error_model="numpy")
+def _box_f32(boxes):
+    """Each box's edges as float32 rounded up and down (x1u x1d x2u x2d y1u y1d y2u y2d); an empty,
+    NaN or inverted box gets edges no interval passes (never in, never undecided)."""
+    out = np.empty((boxes.shape[0], 8), np.float32)
+    inf = _F32(np.inf)
+    for b in range(boxes.shape[0]):
+        for j in range(2):  # x then y
+            lo = boxes[b, j]
+            hi = boxes[b, j + 2]
+            if not (lo < hi):
+                out[b, 4 * j : 4 * j + 4] = inf
+                continue
+            for i, e_ in ((0, lo), (2, hi)):
+                f = _F32(e_)
+                fu = f if np.float64(f) >= e_ else np.nextafter(f, inf)
+                fd = f if np.float64(f) <= e_ else np.nextafter(f, -inf)
+                out[b, 4 * j + i] = fu
+                out[b, 4 * j + i + 1] = fd
+    return out
+
+
+@numba.njit(nogil=True, cache=True, error_model="numpy")
+def _range_kernel(flat, npts, min_r2, t_max, rho2_min, sect, fast, use_fast, exact, kinds, intr, sizes, r2max, zmin,
+                  e32, boxes, box_start, est, pct, bin_m, window, frac, min_pts,
+                  xs, ys, zs, ss, az, fl, blk, ul, uh, vl, vh, st,
+                  mem_rng, sorted_r, seg, out, n_seen):
+    ncam = sizes.shape[0]
     nbox = boxes.shape[0]
-    # The box grids of all cameras (CSR per camera) and their bounding arrays.
-    max_cells = 1
-    for c in range(ncam):
-        max_cells = max(max_cells, ((sizes[c, 0] + _CELL - 1) // _CELL) * ((sizes[c, 1] + _CELL - 1) // _CELL))
-    grid_start = np.zeros((ncam, max_cells + 2), np.int64)  # + an always-empty cell for unseen points
-    grid_n = np.zeros(ncam, np.int64)
-    grid_ncx = np.zeros(ncam, np.int64)
-    grid_ncell = np.zeros(ncam, np.int64)
-    total = 0
-    starts = []
-    lists = []
-    for c in range(ncam):
-        ncx = (sizes[c, 0] + _CELL - 1) // _CELL
-        ncy = (sizes[c, 1] + _CELL - 1) // _CELL
-        cs, cb = _build_grid(boxes, box_start[c], box_start[c + 1], np.float64(sizes[c, 0]),
-                             np.float64(sizes[c, 1]), np.float64(_CELL), ncx, ncy)
-        grid_start[c, : ncx * ncy + 1] = cs
-        grid_start[c, ncx * ncy + 1] = cs[ncx * ncy]
-        grid_n[c] = cs[ncx * ncy]
-        grid_ncx[c] = ncx
-        grid_ncell[c] = ncx * ncy
-        starts.append(total)
-        lists.append(cb)
-        total += max(cb.shape[0], 1)
-    grid_boxes = np.empty(max(total, 1), np.int64)
-    for c in range(ncam):
-        cb = lists[c]
-        grid_boxes[starts[c] : starts[c] + cb.shape[0]] = cb
-    bx1 = boxes[:, 0].copy()
-    by1 = boxes[:, 1].copy()
-    bx2 = boxes[:, 2].copy()
-    by2 = boxes[:, 3].copy()
-    # Chunk buffers (stay in L1/L2).
-    mask = np.empty(_CHUNK, np.int32)
-    blkmask = np.empty(_CHUNK // _BLOCK + 1, np.int32)
-    xb = np.empty(_CHUNK, np.float32)
-    yb = np.empty(_CHUNK, np.float32)
-    zb = np.empty(_CHUNK, np.float32)
-    ub = np.empty(_CHUNK, np.float64)
-    vb = np.empty(_CHUNK, np.float64)
-    rb = np.empty(_CHUNK, np.float64)
-    qb = np.empty(_CHUNK, np.int32)
-    box_cnt = np.zeros(nbox, np.int64)
+    box_f32 = _box_f32(boxes)
+    rects = np.empty((_CHUNK // _SUB + 1, 4), np.int32)
+    flags = np.zeros(_CHUNK, np.uint8)
     n_mem = 0
-    cap = mem_box.shape[0]
+    n_seg = 0
     nonfinite = 0
     near = 0
     for c in range(ncam):
         n_seen[c] = 0
     for i0 in range(0, npts, _CHUNK):
         n = min(_CHUNK, npts - i0)
-        nf, nr = _cull_chunk(pts, i0, n, cull, ncam, min_r2, mask, xb, yb, zb)
+        nf, nr = _load_chunk(flat, i0, n, min_r2, xs, ys, zs)
         nonfinite += nf
         near += nr
-        nblk = (n + _BLOCK - 1) // _BLOCK
-        for blk in range(nblk):  # the OR of each block's flags
-            acc_ = np.int32(0)
-            for j in range(blk * _BLOCK, min(blk * _BLOCK + _BLOCK, n)):
-                acc_ |= mask[j]
-            blkmask[blk] = acc_
+        n16 = (n + _BLOCK - 1) // _BLOCK * _BLOCK
+        for k in range(n, n16):  # pad the last block: never seen
+            xs[k] = np.nan
+            ys[k] = 0.0
+            zs[k] = 0.0
+        _prep_chunk(xs, ys, zs, n16, t_max, rho2_min, ss, az)
+        _sector_flags(az, n16, sect, fl)
+        nblk = n16 // _BLOCK
+        _block_flags(fl, nblk, blk)
         for c in range(ncam):
-            bit = np.int32(2 << c)
-            has_boxes = grid_n[c] > 0
-            blk = 0
-            while blk < nblk:
-                # Skip blocks where stage 1 flagged nothing for this camera; take a run of blocks.
-                if blkmask[blk] & bit == 0:
-                    blk += 1
+            bit = np.uint8(1 << c)
+            W = np.float64(sizes[c, 0])
+            H = np.float64(sizes[c, 1])
+            blk_i = 0
+            while blk_i < nblk:
+                # Skip blocks no point of which may be seen by this camera; take a run of blocks.
+                if blk[blk_i] & bit == 0:
+                    blk_i += 1
                     continue
-                b_end = blk + 1
-                while b_end < nblk and blkmask[b_end] & bit:
+                b_end = blk_i + 1
+                while b_end < nblk and blk[b_end] & bit:
                     b_end += 1
-                s = blk * _BLOCK
-                e = min(b_end * _BLOCK, n)
-                blk = b_end
-                # Stage 2 on the run [s, e): exact projection (vectorized).
-                m = e - s
-                n_seen[c] += _project_list(xb[s:e], yb[s:e], zb[s:e], m, exact[c], kinds[c], intr[c],
-                                           sizes[c, 0], sizes[c, 1], r2max[c], zmin, ub, vb, rb, qb, grid_ncx[c],
-                                           grid_ncell[c])
-                if not has_boxes:
-                    continue
-                # Stage 3: points in cells with boxes.
-                gs = grid_start[c]
-                off = starts[c]
-                for j in range(m):
-                    q = qb[j]  # unseen points sit in the empty sentinel cell
-                    e0 = gs[q]
-                    e1 = gs[q + 1]
-                    if e0 == e1:
-                        continue
-                    u_ = ub[j] + 0.5  # calib pixel -> continuous box frame
-                    v_ = vb[j] + 0.5
-                    rk = math.sqrt(rb[j])
-                    for t in range(e0, e1):
-                        b = grid_boxes[off + t]
-                        if (u_ >= bx1[b]) & (u_ < bx2[b]) & (v_ >= by1[b]) & (v_ < by2[b]):
-                            if n_mem < cap:
-                                mem_box[n_mem] = b
-                                mem_rng[n_mem] = rk
-                            n_mem += 1
-    if n_mem > cap:
-        return nonfinite, near, n_mem  # the caller grows the buffers and runs again
-    # Stage 4: counting sort by box, then the estimator per box.
-    for t in range(n_mem):
-        box_cnt[mem_box[t]] += 1
-    offs = np.empty(nbox + 1, np.int64)
-    acc = 0
+                s = blk_i * _BLOCK
+                e = b_end * _BLOCK
+                blk_i = b_end
+                if use_fast[c]:
+                    n_seen[c] += _project_fast(xs, ys, zs, ss, s, e, fast[c], ul, uh, vl, vh, st)
+                else:
+                    n_seen[c] += _project_exact(xs, ys, zs, s, e, exact[c], kinds[c], intr[c], W, H, r2max[c], zmin,
+                                                e32[c], ul, uh, vl, vh, st)
+                # Stage 4: each box against the points of the sub-runs (_SUB points) whose rectangle
+                # of surely seen points it overlaps, vectorized; then the undecided points against
+                # every box of the camera.
+                nsub = (e - s + _SUB - 1) // _SUB
+                _sub_rects(ul, uh, vl, vh, st, s, e, rects)
+                for b in range(box_start[c], box_start[c + 1]):
+                    bx1, by1, bx2, by2 = boxes[b, 0], boxes[b, 1], boxes[b, 2], boxes[b, 3]
+                    i = 0
+                    while i < nsub:
+                        if not ((bx2 > rects[i, 0]) & (bx1 < rects[i, 1]) & (by2 > rects[i, 2]) & (by1 < rects[i, 3])):
+                            i += 1
+                            continue
+                        i1 = i + 1
+                        while i1 < nsub and ((bx2 > rects[i1, 0]) & (bx1 < rects[i1, 1]) & (by2 > rects[i1, 2])
+                                             & (by1 < rects[i1, 3])):
+                            i1 += 1
+                        s2 = s + i * _SUB
+                        e2 = min(s + i1 * _SUB, e)
+                        i = i1
+                        if _box_flags(ul, uh, vl, vh, st, s2, e2, box_f32, b, flags) == 0:
+                            continue
+                        n0 = n_mem
+                        n_mem = _emit(flags, s2, e2, boxes[b], xs, ys, zs, exact[c], kinds[c], intr[c], W, H,
+                                      r2max[c], zmin, mem_rng, n_mem)
+                        if n_mem > n0:
+                            if n_seg < seg.shape[0]:
+                                seg[n_seg, 0] = b
+                                seg[n_seg, 1] = n0
+                                seg[n_seg, 2] = n_mem - n0
+                            n_seg += 1
+                if use_fast[c]:
+                    n_mem, n_seg, extra = _undecided(st, s, e, xs, ys, zs, exact[c], kinds[c], intr[c], W, H, r2max[c],
+                                                     zmin, boxes, box_start[c], box_start[c + 1], mem_rng, n_mem,
+                                                     seg, n_seg)
+                    n_seen[c] += extra
+    if n_mem > mem_rng.shape[0] or n_seg > seg.shape[0]:
+        return nonfinite, near, n_mem, n_seg  # the caller grows the buffers and runs again
+    # Stage 5: the segments (box, start, length) of memberships to one run of ranges per box
+    # (square roots taken on the way), then the estimator per box.
+    offs = np.zeros(nbox + 1, np.int64)
+    for i in range(n_seg):
+        offs[seg[i, 0] + 1] += seg[i, 2]
     for b in range(nbox):
-        offs[b] = acc
-        acc += box_cnt[b]
-    offs[nbox] = acc
+        offs[b + 1] += offs[b]
     fill = offs[:nbox].copy()
-    sorted_r = np.empty(max(n_mem, 1), np.float64)
-    for t in range(n_mem):
-        b = mem_box[t]
-        sorted_r[fill[b]] = mem_rng[t]
-        fill[b] += 1
+    for i in range(n_seg):
+        b = seg[i, 0]
+        src = mem_rng[seg[i, 1] : seg[i, 1] + seg[i, 2]]
+        dst = sorted_r[fill[b] : fill[b] + seg[i, 2]]
+        for t in range(seg[i, 2]):
+            dst[t] = math.sqrt(src[t])  # memberships carry squared ranges
+        fill[b] += seg[i, 2]
+    most = 0
+    for b in range(nbox):
+        most = max(most, offs[b + 1] - offs[b])
+    bins = np.empty(most, np.int32)
+    hist = np.zeros(1024, np.int64)
     for b in range(nbox):
         r = sorted_r[offs[b] : offs[b + 1]]
-        val, used, spread = _estimate(r, est, pct, bin_m, window, frac, min_pts)
-        out_rng[b] = val
-        out_used[b] = used
-        out_in[b] = offs[b + 1] - offs[b]
-        out_spread[b] = spread
-    return nonfinite, near, n_mem
+        val, used, spread = _estimate(r, est, pct, bin_m, window, frac, min_pts, bins, hist)
+        out[b].range = val
+        out[b].n_used = used
+        out[b].n_in_box = offs[b + 1] - offs[b]
+        out[b].spread = spread
+    return nonfinite, near, n_mem, n_seg
+
+
+@numba.njit(nogil=True, cache=True, error_model="numpy")
+def _project_list(xs, ys, zs, n, ex, kind, intr, width, height, r2max, zmin, u_out, v_out, rng_out):
+    """project(): the exact float64 projection of n points; rng_out is NaN where not seen."""
+    for k in range(n):
+        seen, u, v, rr2 = _point64(np.float64(xs[k]), np.float64(ys[k]), np.float64(zs[k]), ex, kind, intr,
+                                   width, height, r2max, zmin)
+        u_out[k] = u
+        v_out[k] = v
+        rng_out[k] = math.sqrt(rr2) if seen else np.nan
 
 
 # ---------------------------------------------------------------------------------------------
@@ -453,7 +763,9 @@ def _frustum(model, margin: float) -> tuple[float, float, float, float]:
     v = np.concatenate([np.zeros_like(t), np.full_like(t, h), t * h, t * h]) - 0.5
     rays = model.unproject(np.stack([u, v], axis=1))
     rmax = float(model.max_radius)
-    lim = rmax if math.isfinite(rmax) else math.inf
+    # Seen points have |x/z|, |y/z| < max_radius; the bound is widened too (clamped to exactly
+    # max_radius, float32 rounding dropped points just inside it).
+    lim = rmax * (1 + 1e-3) + 1e-6 if math.isfinite(rmax) else math.inf
     with np.errstate(invalid="ignore", divide="ignore"):
         xn, yn = rays[:, 0] / rays[:, 2], rays[:, 1] / rays[:, 2]
     good = np.isfinite(xn) & np.isfinite(yn)
@@ -463,6 +775,133 @@ def _frustum(model, margin: float) -> tuple[float, float, float, float]:
     mx = margin * (xhi - xlo) + 1e-3
     my = margin * (yhi - ylo) + 1e-3
     return (max(xlo - mx, -lim), min(xhi + mx, lim), max(ylo - my, -lim), min(yhi + my, lim))
+
+
+def _diamond(angle: float) -> float:
+    """The diamond angle (kernel's azimuth, in [0, 4)) of the direction at ``angle`` radians."""
+    x, y = math.cos(angle), math.sin(angle)
+    t = y / (abs(x) + abs(y))
+    return (t if y >= 0 else 4.0 + t) if x >= 0 else 2.0 - t
+
+
+_ALL_AZIMUTHS = (0.0, 8.0)
+
+
+def _sector(R_cl: np.ndarray, t_cl: np.ndarray, frustum, rho_min: float) -> tuple[float, float]:
+    """The LiDAR azimuths (diamond angle: lo, width) under which a camera may see a point at a
+    horizontal distance >= rho_min from the LiDAR's z axis; ``_ALL_AZIMUTHS`` if no useful bound.
+
+    The widened frustum is the cone from the camera centre C over its four corner rays; its
+    horizontal projection is the arc between the extreme corner azimuths (if they lie within a
+    half-plane). Seen from the LiDAR axis instead of C, a point P's azimuth differs by the angle
+    at P of the triangle (axis, C, P) in the horizontal plane, at most asin(|C_h| / rho) (law of
+    sines; |C_h| < rho). The arc is widened by that for rho = rho_min, plus 0.01 rad."""
+    if not all(math.isfinite(b) for b in frustum):
+        return _ALL_AZIMUTHS
+    xlo, xhi, ylo, yhi = frustum
+    az = []
+    for x, y in ((xlo, ylo), (xhi, ylo), (xlo, yhi), (xhi, yhi)):
+        d = R_cl.T @ np.array([x, y, 1.0])
+        if math.hypot(d[0], d[1]) < 1e-6 * float(np.linalg.norm(d)):
+            return _ALL_AZIMUTHS  # a corner ray along the z axis
+        az.append(math.atan2(d[1], d[0]) % (2 * math.pi))
+    az.sort()
+    gaps = [az[i + 1] - az[i] for i in range(3)] + [az[0] + 2 * math.pi - az[3]]
+    g = int(np.argmax(gaps))
+    if gaps[g] <= math.pi + 0.05:
+        return _ALL_AZIMUTHS  # the cone's projection spans (about) a half-plane or more
+    start = az[(g + 1) % 4]
+    width = 2 * math.pi - gaps[g]
+    c_h = float(np.hypot(*(-R_cl.T @ t_cl)[:2]))
+    if c_h >= 0.9 * rho_min:
+        return _ALL_AZIMUTHS
+    alpha = math.asin(c_h / rho_min) + 0.01
+    width += 2 * alpha
+    if width >= 2 * math.pi - 0.01:
+        return _ALL_AZIMUTHS
+    lo = _diamond((start - alpha) % (2 * math.pi))
+    hi = _diamond((start - alpha + width) % (2 * math.pi))
+    return lo, (hi - lo) % 4.0
+
+
+def _f32_down(v: float) -> np.float32:
+    f = np.float32(v)
+    return f if float(f) <= v else np.nextafter(f, np.float32(-np.inf))
+
+
+def _f32_up(v: float) -> np.float32:
+    f = np.float32(v)
+    return f if float(f) >= v else np.nextafter(f, np.float32(np.inf))
+
+
+_DELTA_N = 1e-3  # normalized-plane margin of the bound's domain around the frustum
+_E_WORTH = 1.0  # px: a camera whose bound can exceed this takes the float64 path (too many undecided)
+
+
+def _fast_bounds(model, frustum, t_max: float, z_cull: float, z_min: float, r2max: float):
+    """The float32 path's error-bound constants for a pinhole camera (None if it does not suit).
+
+    eps = 2**-24; per point s = |x| + |y| + |z| + t_max and w = s / Z (float32, Z > z_cull):
+
+    * X, Y, Z: four products and three sums of float32-rounded R, t: |X32 - X| <= 5.01 eps s
+      (|R_ij| <= 1), likewise Y, Z.
+    * xn = X * (1 / Z): |xn32 - xn| <= 5.02 eps w (1 + Xb) + 2.01 eps Xb, where |xn| <= Xb, the
+      frustum's bound plus _DELTA_N (the frustum test holds for the float32 point; the exact one
+      lies within _DELTA_N / 2 of it because w <= w_bound <= w_domain, below), likewise yn, Yb.
+    * w itself is bounded for every point passing the frustum test: |p| <= |p_cam| + |C| with
+      |C| <= sqrt(3) t_max and |p_cam| <= Z sqrt(1 + Xb^2 + Yb^2), so
+      w <= sqrt(3) sqrt(1 + Xb^2 + Yb^2) + 4 t_max / z_cull (x 1.01 for the rounding).
+    * the lens map (xn, yn) -> (u, v): its partial derivatives are bounded on the rectangle
+      |xn| <= Xb, |yn| <= Yb by the same polynomials in absolute values (Lxx, Lxy, Lyx, Lyy below),
+      so the propagated error is fx (Lxx dxn + Lxy dyn) (v: fy (Lyx dxn + Lyy dyn)); the float32
+      evaluation itself (at most 14 roundings on any path, coefficient rounding included) adds
+      gamma_16 times the expression evaluated in absolute values (|fx| xt + |cx|).
+    * r2 = xn^2 + yn^2: (2 Xb + d) dxn + (2 Yb + d) dyn + 2.01 eps Rb.
+
+    Everything is doubled (which also covers the float64 reference's own rounding, ~1e-16
+    relative, and the rounding of the margin arithmetic in the kernel, each at most half an ulp
+    of a value E already scales with): E = A w + B (px), e_r2 = Ar w + Br, e_z = cz s."""
+    if model.kind != "pinhole" or not all(math.isfinite(b) for b in frustum) or not z_cull > 0:
+        return None
+    eps = _EPS32
+    d = _DELTA_N
+    xlo, xhi, ylo, yhi = frustum
+    Xb = max(abs(xlo), abs(xhi)) + d
+    Yb = max(abs(ylo), abs(yhi)) + d
+    Rb = Xb * Xb + Yb * Yb
+    k1, k2, p1, p2, k3 = (abs(float(v)) for v in model.dist)
+    fx, fy, cx, cy = abs(model.fx), abs(model.fy), abs(model.cx), abs(model.cy)
+    RA = 1 + k1 * Rb + k2 * Rb**2 + k3 * Rb**3
+    RD = k1 + 2 * k2 * Rb + 3 * k3 * Rb**2
+    Lxx = RA + 2 * Xb * Xb * RD + 2 * p1 * Yb + 6 * p2 * Xb
+    Lxy = 2 * Xb * Yb * RD + 2 * p1 * Xb + 2 * p2 * Yb
+    Lyx = Lxy
+    Lyy = RA + 2 * Yb * Yb * RD + 6 * p1 * Yb + 2 * p2 * Xb
+    xt = Xb * RA + 2 * p1 * Xb * Yb + p2 * (Rb + 2 * Xb * Xb)
+    yt = Yb * RA + p1 * (Rb + 2 * Yb * Yb) + 2 * p2 * Xb * Yb
+    c1, c2, g, safety = 5.02, 2.01, 16.5, 2.0
+    A = safety * eps * c1 * max(fx * (Lxx * (1 + Xb) + Lxy * (1 + Yb)), fy * (Lyx * (1 + Xb) + Lyy * (1 + Yb)))
+    B = safety * eps * max(fx * c2 * (Lxx * Xb + Lxy * Yb) + g * (fx * xt + cx),
+                           fy * c2 * (Lyx * Xb + Lyy * Yb) + g * (fy * yt + cy)) + 1e-6
+    w_domain = (d / 2 / eps - c2 * max(Xb, Yb)) / (c1 * (1 + max(Xb, Yb)))
+    w_bound = 1.01 * (math.sqrt(3.0) * math.sqrt(1 + Xb * Xb + Yb * Yb) + 4 * t_max / z_cull)
+    if not (w_bound <= w_domain and A * w_bound + B <= _E_WORTH):
+        return None
+    Ar = safety * eps * c1 * ((2 * Xb + d) * (1 + Xb) + (2 * Yb + d) * (1 + Yb))
+    Br = safety * eps * (c2 * ((2 * Xb + d) * Xb + (2 * Yb + d) * Yb) + 2.01 * Rb)
+    if r2max > 2.0 * Rb:
+        r2lo = r2hi = np.float32(np.inf)  # the fold radius lies beyond the frustum
+    else:
+        r2lo, r2hi = _f32_down(r2max), _f32_up(r2max)
+    return {
+        _F_A: _f32_up(A), _F_B: _f32_up(B), _F_AR: _f32_up(Ar), _F_BR: _f32_up(Br),
+        _F_CZ: _f32_up(safety * c1 * eps),
+        _F_ZLO: _f32_down(z_min), _F_ZHI: _f32_up(z_min), _F_R2LO: r2lo, _F_R2HI: r2hi,
+        _F_UHI: np.float32((model.width - 1) / 2), _F_VHI: np.float32((model.height - 1) / 2),
+    }
+
+
+_RHO_MIN = 1.5  # m: points nearer the LiDAR's z axis are tested against every camera
 
 
 class RangeFinder:
@@ -502,12 +941,12 @@ class RangeFinder:
         self._settings = (_EST_ID[estimator], float(percentile), float(bin_m), int(window_bins),
                           float(cluster_frac), int(cluster_min))
         ncam = len(names)
-        self._cull = np.zeros((ncam, 17), np.float32)
         self._exact = np.zeros((ncam, 12), np.float64)
         self._kinds = np.zeros(ncam, np.int64)
         self._intr = np.zeros((ncam, 9), np.float64)
         self._sizes = np.zeros((ncam, 2), np.int64)
         self._r2max = np.zeros(ncam, np.float64)
+        frusta = []
         for c, name in enumerate(names):
             model = rig.cameras[name].model
             T = np.asarray(rig.transform(name, rig.lidar.name), dtype=np.float64)
@@ -521,17 +960,50 @@ class RangeFinder:
             self._sizes[c] = (model.width, model.height)
             rmax = float(model.max_radius)
             self._r2max[c] = rmax * rmax if math.isfinite(rmax) else np.inf
-            xlo, xhi, ylo, yhi = _frustum(model, _CULL_MARGIN)
-            self._cull[c, :12] = self._exact[c]
-            self._cull[c, 12:16] = (xlo, xhi, ylo, yhi)
-            self._cull[c, 16] = self.z_min * 0.99 - 1e-4  # float32 test must not cull what float64 keeps
+            frusta.append(_frustum(model, _CULL_MARGIN))
+        # The float32 rows: transform, the widened frustum, intrinsics and the error bound.
+        t_max = float(np.abs(self._exact[:, 9:]).max())
+        self._t_max = _f32_up(t_max * (1 + 1e-6))
+        c_h = max(float(np.hypot(*(-self._exact[c, :9].reshape(3, 3).T @ self._exact[c, 9:])[:2])) for c in range(ncam))
+        self._rho_min = max(_RHO_MIN, 2.0 * c_h)
+        self._fast = np.zeros((ncam, _NF), np.float32)
+        self._use_fast = np.zeros(ncam, np.bool_)
+        self._sect = np.zeros((ncam, 2), np.float32)
+        for c, name in enumerate(names):
+            model = rig.cameras[name].model
+            row = self._fast[c]
+            row[:12] = self._exact[c]
+            xlo, xhi, ylo, yhi = frusta[c]
+            row[_F_XLO:_F_YHI + 1] = ((xlo + xhi) / 2, (xhi - xlo) / 2, (ylo + yhi) / 2, (yhi - ylo) / 2)
+            z_cull = self.z_min * 0.99 - 1e-4
+            row[_F_ZC] = _f32_down(z_cull)  # float32 test must not cull what float64 keeps
+            row[_F_FX:_F_CY + 1] = (model.fx, model.fy, model.cx, model.cy)
+            if model.kind == "pinhole":
+                row[_F_K1:_F_K3 + 1] = model.dist  # k1 k2 p1 p2 k3
+            bounds = _fast_bounds(model, frusta[c], float(self._t_max), float(row[_F_ZC]), self.z_min,
+                                  float(self._r2max[c]))
+            if bounds is not None:
+                for i, val in bounds.items():
+                    row[i] = val
+                self._use_fast[c] = True
+            R_cl = self._exact[c, :9].reshape(3, 3)
+            self._sect[c] = _sector(R_cl, self._exact[c, 9:], frusta[c], self._rho_min)
+        # The exact path's pixels go to float32 within this (covers the rounding of |u| <= max(W, H)).
+        self._e32 = np.array([np.float32(4 * _EPS32 * (max(w, h) + 1)) for w, h in self._sizes], np.float32)
+        self._name_set = frozenset(names)
+        self._min_r2 = np.float32(self.min_range_m * self.min_range_m)
+        self._rho2 = np.float32(self._rho_min * self._rho_min)
         self._lock = threading.Lock()
+        f32 = [np.empty(_CHUNK, np.float32) for _ in range(5)]  # xs ys zs ss az
+        self._chunk_ws = (*f32, np.zeros(_CHUNK, np.uint8), np.zeros(_CHUNK // _BLOCK, np.uint8),
+                          *[np.empty(_CHUNK, np.float32) for _ in range(4)], np.zeros(_CHUNK, np.uint8))
         self._ws = None  # membership buffers, grown on demand and reused
+        self._seg = None  # membership segments (box, start, length), likewise
 
     # -- buffers --------------------------------------------------------------------------------
     def _buffers(self, nmem: int):
         if self._ws is None or nmem > self._ws[0].shape[0]:
-            self._ws = (np.empty(nmem, np.int64), np.empty(nmem, np.float64))
+            self._ws = (np.empty(nmem, np.float64), np.empty(nmem, np.float64))
         return self._ws
 
     # -- input checks ---------------------------------------------------------------------------
@@ -545,11 +1017,11 @@ class RangeFinder:
             raise BadScan(f"scan dtype {points.dtype}: expected float32 (float64 is rounded to float32)")
         return np.ascontiguousarray(points[:, :3], dtype=np.float32)  # float64 is rounded to float32
 
-    def _boxes(self, boxes_per_camera) -> tuple[np.ndarray, np.ndarray]:
+    def _boxes(self, boxes_per_camera) -> tuple[np.ndarray, list]:
         names = self.camera_names
         if isinstance(boxes_per_camera, dict):
-            unknown = set(boxes_per_camera) - set(names)
-            if unknown:
+            if not self._name_set.issuperset(boxes_per_camera):
+                unknown = set(boxes_per_camera) - self._name_set
                 raise BadScan(f"boxes for unknown camera(s) {sorted(unknown)}; cameras: {', '.join(names)}")
             seq = [boxes_per_camera.get(n) for n in names]
         else:
@@ -557,45 +1029,50 @@ class RangeFinder:
             if len(seq) != len(names):
                 raise BadScan(f"got boxes for {len(seq)} cameras, the finder has {len(names)} ({', '.join(names)})")
         arrays = []
+        start = [0]
         for n, b in zip(names, seq):
             if b is None:
-                b = np.zeros((0, 4))
-            b = np.asarray(b, dtype=np.float64)
-            if b.size == 0:
-                b = b.reshape(0, 4)
-            if b.ndim != 2 or b.shape[1] != 4:
-                raise BadScan(f"camera {n!r}: boxes must be (K, 4) x1 y1 x2 y2, got shape {b.shape}")
-            arrays.append(b)
-        start = np.zeros(len(names) + 1, np.int64)
-        start[1:] = np.cumsum([len(a) for a in arrays])
-        return np.ascontiguousarray(np.concatenate(arrays, axis=0)), start
+                start.append(start[-1])
+                continue
+            if not (type(b) is np.ndarray and b.dtype == np.float64 and b.ndim == 2 and b.shape[1] == 4):
+                b = np.asarray(b, dtype=np.float64)
+                if b.size == 0:
+                    b = b.reshape(0, 4)
+                if b.ndim != 2 or b.shape[1] != 4:
+                    raise BadScan(f"camera {n!r}: boxes must be (K, 4) x1 y1 x2 y2, got shape {b.shape}")
+            if b.shape[0]:
+                arrays.append(b)
+            start.append(start[-1] + b.shape[0])
+        if len(arrays) == 1:
+            boxes = np.ascontiguousarray(arrays[0])
+        else:
+            boxes = np.concatenate(arrays, axis=0) if arrays else np.zeros((0, 4))
+        return boxes, start
 
     # -- the call -------------------------------------------------------------------------------
     def measure(self, points, boxes_per_camera) -> RangeReport:
         """Range every box; see the class doc. Raises :class:`BadScan` on unusable input."""
         pts = self._points(points)
         boxes, start = self._boxes(boxes_per_camera)
-        nbox = boxes.shape[0]
-        out = np.empty(nbox, RANGE_DTYPE)
-        rng = np.empty(nbox, np.float64)
-        used = np.empty(nbox, np.int32)
-        inb = np.empty(nbox, np.int32)
-        spread = np.empty(nbox, np.float64)
+        out = np.empty(boxes.shape[0], RANGE_DTYPE)
         n_seen = np.zeros(len(self.camera_names), np.int64)
-        min_r2 = np.float32(self.min_range_m * self.min_range_m)
         with self._lock:
-            nmem = max(0 if self._ws is None else self._ws[0].shape[0], 2 * pts.shape[0], 1024)
+            nmem = max(0 if self._ws is None else self._ws[0].shape[0], pts.shape[0], 1024)
+            nseg = max(0 if self._seg is None else self._seg.shape[0], 4096)
             while True:
-                mem_box, mem_rng = self._buffers(nmem)
-                nonfinite, near, n_mem = _range_kernel(
-                    pts, self._cull, self._exact, self._kinds, self._intr, self._sizes, self._r2max,
-                    self.z_min, min_r2, boxes, start, *self._settings,
-                    mem_box, mem_rng, rng, used, inb, spread, n_seen)
-                if n_mem <= mem_box.shape[0]:
+                mem_rng, sorted_r = self._buffers(nmem)
+                if self._seg is None or self._seg.shape[0] < nseg:
+                    self._seg = np.empty((nseg, 3), np.int64)
+                nonfinite, near, n_mem, n_seg = _range_kernel(
+                    pts.reshape(-1), pts.shape[0], self._min_r2, self._t_max, self._rho2, self._sect, self._fast,
+                    self._use_fast, self._exact, self._kinds, self._intr, self._sizes, self._r2max, self.z_min,
+                    self._e32, boxes, np.array(start, np.int64), *self._settings, *self._chunk_ws,
+                    mem_rng, sorted_r, self._seg, out, n_seen)
+                if n_mem <= mem_rng.shape[0] and n_seg <= self._seg.shape[0]:
                     break
-                nmem = int(n_mem)
-        out["range"], out["n_used"], out["n_in_box"], out["spread"] = rng, used, inb, spread
-        per_camera = [out[start[c]:start[c + 1]].copy() for c in range(len(self.camera_names))]
+                nmem = max(nmem, int(n_mem))
+                nseg = max(nseg, int(n_seg))
+        per_camera = [out[start[c]:start[c + 1]] for c in range(len(self.camera_names))]
         return RangeReport(per_camera, int(pts.shape[0]), int(nonfinite), int(near), n_seen)
 
     def __call__(self, points, boxes_per_camera) -> list:
@@ -607,19 +1084,11 @@ class RangeFinder:
         res = []
         with self._lock:
             for c in range(len(self.camera_names)):
-                sub = _RangeSubset(self, c)
-                res.append(sub.run(pts))
+                res.append(self._project_one(pts, c))
         return res
 
-
-class _RangeSubset:
-    """project(): the same stages for one camera, keeping the point indices (numpy, not hot)."""
-
-    def __init__(self, finder: RangeFinder, c: int):
-        self.f, self.c = finder, c
-
-    def run(self, pts):
-        f, c = self.f, self.c
+    def _project_one(self, pts, c):
+        """project() for camera c: the exact float64 projection of every point (numpy, not hot)."""
         n = pts.shape[0]
         xs = np.ascontiguousarray(pts[:, 0], dtype=np.float32)
         ys = np.ascontiguousarray(pts[:, 1], dtype=np.float32)
@@ -627,11 +1096,10 @@ class _RangeSubset:
         u = np.empty(n)
         v = np.empty(n)
         r = np.empty(n)
-        q = np.empty(n, np.int32)
-        _project_list(xs, ys, zs, n, f._exact[c], f._kinds[c], f._intr[c], f._sizes[c, 0], f._sizes[c, 1],
-                      f._r2max[c], f.z_min, u, v, r, q, 1, -1)
+        _project_list(xs, ys, zs, n, self._exact[c], self._kinds[c], self._intr[c], float(self._sizes[c, 0]),
+                      float(self._sizes[c, 1]), self._r2max[c], self.z_min, u, v, r)
         with np.errstate(invalid="ignore", over="ignore"):
             r2 = xs * xs + ys * ys + zs * zs  # float32, as the kernel's stage 1
-            keep = np.isfinite(r) & (r2 >= np.float32(f.min_range_m * f.min_range_m))
+            keep = np.isfinite(r) & (r2 >= np.float32(self.min_range_m * self.min_range_m))
         idx = np.nonzero(keep)[0]
-        return idx, np.stack([u[idx], v[idx]], axis=1), np.sqrt(r[idx])
+        return idx, np.stack([u[idx], v[idx]], axis=1), r[idx]

@@ -126,10 +126,10 @@ def ref_estimate(r, est, pct=20.0, bin_m=0.2, window=3, frac=0.25, min_pts=3):
     return sel.mean(), len(sel), sel.std()
 
 
-def reference(rig, names, P, boxes, est="cluster", **kw):
+def reference(rig, names, P, boxes, est="cluster", min_range=0.3, **kw):
     out = []
     for name, bx in zip(names, boxes):
-        Pc, uv, seen = ref_project(rig, name, P)
+        Pc, uv, seen = ref_project(rig, name, P, min_range=min_range)
         rng_ = np.linalg.norm(Pc, axis=1)
         ub, vb = uv[:, 0] + 0.5, uv[:, 1] + 0.5
         rows = []
@@ -208,6 +208,146 @@ def test_folded_projection_is_culled():
     res = finder(P, [np.array([[0, 0, 640, 480.0]])])[0]
     assert res["n_in_box"][0] == 1 and res["range"][0] == pytest.approx(np.linalg.norm(P[1].astype(np.float64)))
 
+
+
+# ---- the float32 fast path's decisions at its edges ----------------------------------------------
+def _to_lidar(rig, name, Pc):
+    """Camera-frame points to LiDAR-frame float32 points (the float32 rounding moves each pixel by
+    ~1e-4 px: right inside the float32 bound, where it must hand over to float64)."""
+    T = rig.transform(name, rig.lidar.name)
+    return ((np.asarray(Pc, np.float64) - T[:3, 3]) @ T[:3, :3]).astype(np.float32)
+
+
+def _points_at_pixels(rig, name, uv, rng, near=1.0, far=30.0):
+    rays = rig.cameras[name].model.unproject(np.asarray(uv, np.float64))
+    rays = rays[np.isfinite(rays).all(axis=1)]
+    return _to_lidar(rig, name, rays * rng.uniform(near, far, (len(rays), 1)))
+
+
+def _edge_distance(rig, name, P, boxes):
+    """Per point, the distance (px) of its float64 reference pixel to the nearest box edge or image
+    border (inf where not in front)."""
+    m = rig.cameras[name].model
+    _, uv, _ = ref_project(rig, name, P, min_range=0.0)
+    ub, vb = uv[:, 0] + 0.5, uv[:, 1] + 0.5
+    edges_u = np.concatenate([boxes[:, 0], boxes[:, 2], [0.0, m.width]])
+    edges_v = np.concatenate([boxes[:, 1], boxes[:, 3], [0.0, m.height]])
+    with np.errstate(invalid="ignore"):
+        du = np.abs(ub[:, None] - edges_u[None]).min(axis=1)
+        dv = np.abs(vb[:, None] - edges_v[None]).min(axis=1)
+    return np.where(np.isfinite(uv).all(axis=1), np.minimum(du, dv), np.inf)
+
+
+def test_points_on_box_edges_and_image_borders():
+    # The D455 rig takes the float32 path; points whose exact pixel lies on (within ~1e-4 px of) a
+    # box edge or the image border must get the float64 reference's decision, box by box.
+    rig = load_rig(RIG_PATH)
+    finder = RangeFinder(rig, min_range_m=0.0)
+    assert finder._use_fast.all()  # the path under test
+    rng = np.random.default_rng(21)
+    names = finder.camera_names
+    boxes, scans = [], []
+    for n in names:
+        m = rig.cameras[n].model
+        x1 = np.floor(rng.uniform(0, 0.7 * m.width, 8)) + rng.choice([0.0, 0.25, 0.5], 8)  # integer and fractional edges
+        y1 = np.floor(rng.uniform(0, 0.7 * m.height, 8)) + rng.choice([0.0, 0.5], 8)
+        b = np.stack([x1, y1, x1 + rng.uniform(20, 300, 8), y1 + rng.uniform(20, 200, 8)], axis=1)
+        b[0] = [0, 0, m.width, m.height]  # the whole image: its edges are the image borders
+        boxes.append(b)
+        t = rng.uniform(0, 1, 3000)
+        us = np.concatenate([b[:, 0], b[:, 2]])[rng.integers(0, 16, 3000)]
+        vs = np.concatenate([b[:, 1], b[:, 3]])[rng.integers(0, 16, 3000)]
+        on_u = np.stack([us, t * m.height], axis=1)  # on vertical edges
+        on_v = np.stack([t * m.width, vs], axis=1)  # on horizontal edges
+        uv = np.concatenate([on_u, on_v]) - 0.5  # continuous frame -> calib pixels
+        uv += rng.choice([0.0, 1e-6, -1e-6, 1e-3, -1e-3], (len(uv), 1))
+        scans.append(_points_at_pixels(rig, n, uv, rng))
+    P = np.concatenate(scans)
+    got = finder.measure(P, boxes)
+    for c, n in enumerate(names):
+        assert got.n_seen[c] == ref_project(rig, n, P, min_range=0.0)[2].sum()
+    assert_same(got.per_camera, reference(rig, names, P, boxes, min_range=0.0))
+    # The test did exercise the undecided band: many points within the float32 bound of an edge.
+    close = sum(int((_edge_distance(rig, n, P, b) < 1e-2).sum()) for n, b in zip(names, boxes))
+    assert close > 5000
+
+
+def test_points_at_the_near_plane_and_the_fold_radius():
+    # z_min and max_radius are decided in float32 with margins; points right at them take float64.
+    from scipy.spatial.transform import Rotation
+
+    model = PinholeCamera(640, 480, 300.0, 300.0, 320.0, 240.0, [-0.45, 0.0, 0.001, -0.002, 0.0])
+    assert math.isfinite(model.max_radius)  # it folds (as test_folded_projection_is_culled's)
+    T = np.eye(4)  # a rotated camera 0.6 m from the LiDAR: several float32 roundings per coordinate
+    T[:3, :3] = Rotation.from_rotvec([0.3, -0.5, 0.2]).as_matrix()
+    T[:3, 3] = [0.4, -0.3, 0.3]
+    rig = Rig([Camera("c", model, T)], Lidar("l", np.eye(4), 16, 512, (-15.0, 15.0), 100.0))
+    finder = RangeFinder(rig, z_min=0.05)
+    assert finder._use_fast[0]  # the path under test
+    rng = np.random.default_rng(22)
+    n = 20000
+    # Near plane: z within +-1e-3 of z_min (relative), anywhere in view.
+    z = 0.05 * (1 + rng.choice([-1, 1], n) * 10.0 ** rng.uniform(-9, -3, n))
+    near = np.stack([rng.uniform(-0.8, 0.8, n) * z, rng.uniform(-0.6, 0.6, n) * z, z], axis=1)
+    # Fold radius: normalized radius within +-1e-3 of max_radius (relative), all directions.
+    phi = rng.uniform(0, 2 * np.pi, n)
+    rad = model.max_radius * (1 + rng.choice([-1, 1], n) * 10.0 ** rng.uniform(-9, -3, n))
+    d = rng.uniform(0.5, 20, n)
+    fold = np.stack([rad * np.cos(phi) * d, rad * np.sin(phi) * d, d], axis=1)
+    camera = rig.transform("c", "l")
+    P = ((np.concatenate([near, fold]) - camera[:3, 3]) @ camera[:3, :3]).astype(np.float32)
+    boxes = [np.array([[0, 0, 640, 480], [100.5, 50.25, 400, 300], [-5, -5, 20.5, 480]], float)]
+    got = finder.measure(P, boxes)
+    Pc, _, seen = ref_project(rig, "c", P, min_range=0.0)
+    assert 0 < seen.sum() < len(P)
+    assert got.n_seen[0] == seen.sum()
+    assert_same(got.per_camera, reference(rig, ["c"], P, boxes, min_range=0.0))
+
+
+def test_sector_cull_keeps_every_seen_point():
+    # Cameras looking up (their frustum holds the LiDAR's z axis), sideways at a large offset from
+    # the LiDAR (parallax), and points near the LiDAR's axis (tested against every camera).
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(23)
+    cams = []
+    up = np.eye(4)  # optical z along LiDAR +z
+    up[:3, 3] = [0.1, 0.0, 0.3]
+    cams.append(Camera("up", PinholeCamera(800, 600, 400.0, 400.0, 400.0, 300.0, [-0.05, 0.01, 0, 0, 0]), up))
+    side = np.eye(4)  # looking along +y from 1.2 m beside the LiDAR
+    side[:3, :3] = Rotation.from_euler("xyz", [-90, 0, 0], degrees=True).as_matrix()
+    side[:3, 3] = [1.2, 0.0, 0.0]
+    cams.append(Camera("side", PinholeCamera(1280, 720, 500.0, 500.0, 640.0, 360.0, [-0.1, 0.02, 0, 0, 0]), side))
+    rig = Rig(cams, Lidar("lidar", np.eye(4), 64, 2048, (-30.0, 60.0), 100.0, min_range_m=0.1))
+    finder = RangeFinder(rig)
+    def sweep(n, r_lo, r_hi):  # in azimuth order, as a spinning LiDAR delivers them
+        az = np.sort(rng.uniform(0, 2 * np.pi, n))
+        el = rng.uniform(-0.5, 1.5, n)
+        r = rng.uniform(r_lo, r_hi, n)
+        return np.stack([r * np.cos(el) * np.cos(az), r * np.cos(el) * np.sin(az), r * np.sin(el)], axis=1)
+
+    # Near points in a sweep of their own: the far sweep's blocks are flagged by azimuth alone.
+    P = np.concatenate([sweep(20000, 0.1, 3.0), sweep(60000, 2.5, 12.0)]).astype(np.float32)
+    names = finder.camera_names
+    boxes = [random_boxes(rng, rig.cameras[nm].model, k=6) for nm in names]
+    report = finder.measure(P, boxes)
+    for c, nm in enumerate(names):
+        assert report.n_seen[c] == ref_project(rig, nm, P, min_range=0.1)[2].sum() > 100
+    assert_same(report.per_camera, reference(rig, names, P, boxes, min_range=0.1))
+
+
+def test_segment_buffer_grows():
+    # Boxes in an unordered scan: every chunk meets every box, more segments than the first buffer.
+    rng = np.random.default_rng(24)
+    rig = random_rig(rng, n_cams=5)
+    P = random_scan(rng, n=131072, bad=False)
+    names = list(rig.cameras)
+    boxes = [random_boxes(rng, rig.cameras[n].model, k=40) for n in names]
+    finder = RangeFinder(rig, estimator="mean")
+    got = finder(P, boxes)
+    assert finder._seg.shape[0] > 4096  # grown
+    assert_same(got, reference(rig, names, P, boxes, "mean"))
+    assert_same(finder(P, boxes), got)
 
 def test_membership_buffer_grows():
     rng = np.random.default_rng(13)
