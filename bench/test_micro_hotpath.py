@@ -99,6 +99,8 @@ def test_window_push_full_ring(benchmark, frame):
         k = state["k"] = state["k"] + 1
         w.push(frame, float(k % 13), 120.0, 0.04 * k, k)
 
+    for _ in range(8):  # full before the first timed push (and with --benchmark-disable, one call)
+        push()
     benchmark(push)
     assert len(w) == 8
 
