@@ -2,14 +2,22 @@
 
 The image selector of the paper ranks every camera frame by the variance of its 3x3 Laplacian
 and infers only the sharpest frame of each camera's window; the comms filter keeps the
-brightest frame too. Both numbers come out of one fused numba loop that reads each pixel once:
+brightest frame too. Both numbers come out of one numba pass over the image, row by row, that
+reads each pixel once:
 
 * luma exactly as ``cv2.cvtColor(..., COLOR_BGR2GRAY)`` computes it for uint8 (OpenCV's
-  fixed point: ``Y = (3735 B + 19235 G + 9798 R + 16384) >> 15``), into a three-row ring;
+  fixed point: ``Y = (3735 B + 19235 G + 9798 R + 16384) >> 15``), one row at a time into a
+  three-row ring, with the row's sum;
 * the Laplacian with OpenCV's ``ksize=1`` kernel ``[0 1 0; 1 -4 1; 0 1 0]`` and
-  ``BORDER_REFLECT_101`` (``cv2.Laplacian``'s default), in int16;
-* its sum and sum of squares in int32 per row segment (at most 2048 pixels, so no overflow)
-  and int64 per frame, so the variance is exact integer arithmetic until one final division.
+  ``BORDER_REFLECT_101`` (``cv2.Laplacian``'s default), in int16, and its sum of squares in int32
+  per row segment (at most 2048 pixels, so no overflow) and int64 per frame; its sum telescopes
+  to the row sums and the end pixels, so the variance is exact integer arithmetic until one
+  final division.
+
+The two loops are separate on purpose: fused, the mix of 32-bit luma and 16-bit Laplacian
+lanes halves the vector width, and a second reduction next to the sum of squares keeps LLVM
+from using pmaddwd for it (measured on an AVX2 Zen 2: fast mode 1.35x faster apart, same
+results bit for bit; docs/hotpath.md).
 
 ``mode="full"`` equals ``cv2.Laplacian(gray, cv2.CV_64F).var()`` to float64 rounding (about
 1e-15 relative) and the mean equals ``gray.mean()``. ``mode="fast"`` is the cheap mode: the same
@@ -85,28 +93,41 @@ def _luma_px(p0, p1, p2, w0, w1, w2):
 
 @numba.njit(nogil=True, cache=True, inline="always")
 def _luma_row(src, row, out, width, nch, w0, w1, w2):
+    """The luma of one image row into out (int16); returns the row's sum (a loop of its own: a
+    reduction beside the luma products narrows their vectors)."""
     fr = src[row]
     step = np.uint64(nch)  # unsigned indices: no wrap-around checks, so LLVM vectorizes
     for j in range(width):
         k = np.uint64(j) * step
         out[j] = _luma_px(fr[k], fr[k + np.uint64(1)], fr[k + np.uint64(2)], w0, w1, w2)
+    return _row_sum(out, width)
 
 
 @numba.njit(nogil=True, cache=True, inline="always")
-def _lap_border(up, cur, dn, width, acc):
-    # Border columns, BORDER_REFLECT_101: column -1 is column 1, column W is column W-2.
+def _row_sum(row, width):
+    """Sum of a luma row (uint8 or int16), int32 per segment."""
+    total = np.int64(0)
+    for j0 in range(0, width, _SEG):
+        part = i32(0)
+        for j in range(np.uint64(j0), np.uint64(min(j0 + _SEG, width))):
+            part = i32(part + i32(row[j]))
+        total += part
+    return total
+
+
+@numba.njit(nogil=True, cache=True, inline="always")
+def _lap_row(up, cur, dn, ru, rc, rd, width, acc):
+    """Accumulate the Laplacian sum, sum of squares and luma sum of one row into acc (int64[3]).
+
+    ru, rc, rd: the sums of the rows up, cur and dn. The interior Laplacian telescopes:
+    sum_j (up_j + dn_j + c_(j-1) + c_(j+1) - 4 c_j) over j = 1..W-2 is ru + rd - 2 rc less the
+    end terms below, so the loop accumulates only the squares: alone in its loop, the int16
+    products of that reduction become pmaddwd (16 lanes on AVX2) instead of 32-bit multiplies."""
     last = width - 1
-    lap0 = np.int64(up[0]) + np.int64(dn[0]) + 2 * np.int64(cur[1]) - 4 * np.int64(cur[0])
-    lap1 = np.int64(up[last]) + np.int64(dn[last]) + 2 * np.int64(cur[last - 1]) - 4 * np.int64(cur[last])
-    acc[0] += lap0 + lap1
-    acc[1] += lap0 * lap0 + lap1 * lap1
-    acc[2] += np.int64(cur[0]) + np.int64(cur[last])
-
-
-@numba.njit(nogil=True, cache=True, inline="always")
-def _lap_row(up, cur, dn, width, acc):
-    """Accumulate the Laplacian sum, sum of squares and luma sum of one row into acc (int64[3])."""
-    # Interior columns, in segments short enough for exact int32 sums. Slices make every index
+    acc[0] += (ru + rd - 2 * rc - np.int64(up[0]) - np.int64(up[last]) - np.int64(dn[0]) - np.int64(dn[last])
+               + 3 * (np.int64(cur[0]) + np.int64(cur[last])) - np.int64(cur[1]) - np.int64(cur[last - 1]))
+    acc[2] += rc
+    # Interior squares, in segments short enough for exact int32 sums. Slices make every index
     # provably non-negative, which lets LLVM vectorize (no wrap-around checks).
     for j0 in range(1, width - 1, _SEG):
         j1 = min(j0 + _SEG, width - 1)
@@ -115,80 +136,27 @@ def _lap_row(up, cur, dn, width, acc):
         cl = cur[j0 - 1 : j1 - 1]
         cc = cur[j0:j1]
         cr = cur[j0 + 1 : j1 + 1]
-        s = i32(0)
         ss = i32(0)
-        sy = i32(0)
         for k in range(j1 - j0):
-            c = cc[k]
-            lap = i16(i16(i16(u[k] + d[k]) + i16(cl[k] + cr[k])) - i16(c * i16(4)))
-            s = i32(s + i32(lap))
+            lap = i16(i16(i16(u[k] + d[k]) + i16(cl[k] + cr[k])) - i16(cc[k] * i16(4)))
             ss = i32(ss + i32(i32(lap) * i32(lap)))
-            sy = i32(sy + i32(c))
-        acc[0] += s
         acc[1] += ss
-        acc[2] += sy
-    _lap_border(up, cur, dn, width, acc)
+    # Border columns, BORDER_REFLECT_101: column -1 is column 1, column W is column W-2.
+    lap0 = np.int64(up[0]) + np.int64(dn[0]) + 2 * np.int64(cur[1]) - 4 * np.int64(cur[0])
+    lap1 = np.int64(up[last]) + np.int64(dn[last]) + 2 * np.int64(cur[last - 1]) - 4 * np.int64(cur[last])
+    acc[0] += lap0 + lap1
+    acc[1] += lap0 * lap0 + lap1 * lap1
 
 
 @numba.njit(nogil=True, cache=True, inline="always")
-def _lap_row_fused(up, cur, dn, src, r_dn, width, nch, w0, w1, w2, acc):
-    """As _lap_row, computing the luma of the row below (image row r_dn) into dn on the way."""
-    fr = src[r_dn]
-    step = np.uint64(nch)
-    last = np.uint64(width - 1)
-    dn[0] = _luma_px(fr[0], fr[1], fr[2], w0, w1, w2)
-    dn[width - 1] = _luma_px(fr[last * step], fr[last * step + np.uint64(1)], fr[last * step + np.uint64(2)], w0, w1, w2)
-    if width - 2 <= _SEG:
-        # One segment (frames up to 2050 pixels wide): plain indices from the constant 1.
-        s = i32(0)
-        ss = i32(0)
-        sy = i32(0)
-        for j in range(1, width - 1):
-            dj = _luma_px(fr[nch * j], fr[nch * j + 1], fr[nch * j + 2], w0, w1, w2)
-            dn[j] = dj
-            c = cur[j]
-            lap = i16(i16(i16(up[j] + dj) + i16(cur[j - 1] + cur[j + 1])) - i16(c * i16(4)))
-            s = i32(s + i32(lap))
-            ss = i32(ss + i32(i32(lap) * i32(lap)))
-            sy = i32(sy + i32(c))
-        acc[0] += s
-        acc[1] += ss
-        acc[2] += sy
-        _lap_border(up, cur, dn, width, acc)
-        return
-    for j0 in range(1, width - 1, _SEG):
-        j1 = min(j0 + _SEG, width - 1)
-        u = up[j0:j1]
-        d = dn[j0:j1]
-        cl = cur[j0 - 1 : j1 - 1]
-        cc = cur[j0:j1]
-        cr = cur[j0 + 1 : j1 + 1]
-        px = fr[nch * j0 : nch * j1]
-        s = i32(0)
-        ss = i32(0)
-        sy = i32(0)
-        for k in range(j1 - j0):
-            dk = _luma_px(px[nch * k], px[nch * k + 1], px[nch * k + 2], w0, w1, w2)
-            d[k] = dk
-            c = cc[k]
-            lap = i16(i16(i16(u[k] + dk) + i16(cl[k] + cr[k])) - i16(c * i16(4)))
-            s = i32(s + i32(lap))
-            ss = i32(ss + i32(i32(lap) * i32(lap)))
-            sy = i32(sy + i32(c))
-        acc[0] += s
-        acc[1] += ss
-        acc[2] += sy
-    _lap_border(up, cur, dn, width, acc)
-
-
-@numba.njit(nogil=True, cache=True, inline="always")
-def _ensure_row(src, r, ring, tag, width, nch, w0, w1, w2):
-    """Make sure ring slot r % 3 holds the luma of image row r (each row is computed once)."""
+def _ensure_row(src, r, ring, tag, rsum, width, nch, w0, w1, w2):
+    """Make sure ring slot r % 3 holds the luma of image row r (each row is computed once) and
+    rsum[slot] its sum."""
     slot = r % 3
     if tag[slot] != r:
-        _luma_row(src, r, ring[slot], width, nch, w0, w1, w2)
+        rsum[slot] = _luma_row(src, r, ring[slot], width, nch, w0, w1, w2)
         tag[slot] = r
-    return ring[slot]
+    return slot
 
 
 @numba.njit(nogil=True, cache=True, inline="always")
@@ -203,9 +171,11 @@ def _stats(src, height, width, nch, w0, w1, w2, band, period):
     """Colour body: src is (H, W*nch) uint8 C-contiguous, luma goes through a three-row ring.
 
     band == 0: every row, borders reflected (exact). Otherwise rows 1 + m*period + (0..band-1).
+    Each luma row is computed once (a loop of its own), then the Laplacian rows read the ring.
     """
     ring = np.empty((3, width), np.int16)
     tag = np.full(3, -1, np.int64)  # which image row each ring slot holds
+    rsum = np.zeros(3, np.int64)
     acc = np.zeros(3, np.int64)
     n_rows = 0
     for start in range(0 if band == 0 else 1, height - 1 if band else height, period):
@@ -213,29 +183,31 @@ def _stats(src, height, width, nch, w0, w1, w2, band, period):
             # BORDER_REFLECT_101: row -1 is row 1, row H is row H-2.
             r_up = i - 1 if i > 0 else 1
             r_dn = i + 1 if i < height - 1 else height - 2
-            up = _ensure_row(src, r_up, ring, tag, width, nch, w0, w1, w2)
-            cur = _ensure_row(src, i, ring, tag, width, nch, w0, w1, w2)
-            slot = r_dn % 3
-            if tag[slot] == r_dn:
-                _lap_row(up, cur, ring[slot], width, acc)
-            else:
-                _lap_row_fused(up, cur, ring[slot], src, r_dn, width, nch, w0, w1, w2, acc)
-                tag[slot] = r_dn
+            su = _ensure_row(src, r_up, ring, tag, rsum, width, nch, w0, w1, w2)
+            sc = _ensure_row(src, i, ring, tag, rsum, width, nch, w0, w1, w2)
+            sd = _ensure_row(src, r_dn, ring, tag, rsum, width, nch, w0, w1, w2)
+            _lap_row(ring[su], ring[sc], ring[sd], rsum[su], rsum[sc], rsum[sd], width, acc)
             n_rows += 1
     return _finish(acc, n_rows * width)
 
 
 @numba.njit(nogil=True, cache=True)
 def _stats_gray(src, band, period):
-    """Gray / Y body: the rows of src are the luma, read in place."""
+    """Gray / Y body: the rows of src are the luma, read in place (their sums cached by row)."""
     height, width = src.shape
     acc = np.zeros(3, np.int64)
+    tag = np.full(3, -1, np.int64)
+    rsum = np.zeros(3, np.int64)
     n_rows = 0
     for start in range(0 if band == 0 else 1, height - 1 if band else height, period):
         for i in range(start, min(start + max(band, 1), height - (1 if band else 0))):
             r_up = i - 1 if i > 0 else 1
             r_dn = i + 1 if i < height - 1 else height - 2
-            _lap_row(src[r_up], src[i], src[r_dn], width, acc)
+            for r in (r_up, i, r_dn):
+                if tag[r % 3] != r:
+                    rsum[r % 3] = _row_sum(src[r], width)
+                    tag[r % 3] = r
+            _lap_row(src[r_up], src[i], src[r_dn], rsum[r_up % 3], rsum[i % 3], rsum[r_dn % 3], width, acc)
             n_rows += 1
     return _finish(acc, n_rows * width)
 

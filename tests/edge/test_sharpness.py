@@ -124,6 +124,24 @@ def test_fast_mode_samples_bands_of_rows():
     assert rel(frame_stats(img, mode=(1, 1)).sharpness, lap[1:-1].var()) < 1e-9
 
 
+
+@pytest.mark.parametrize("shape", [(40, 3), (37, 2049), (21, 2050), (9, 4100)])
+@pytest.mark.parametrize("mode", [(1, 1), (2, 3), (3, 5), (8, 16)])
+@pytest.mark.parametrize("color", [False, True])
+def test_row_samples_equal_opencv_rows(shape, mode, color):
+    # The interior Laplacian sum comes from row sums (it telescopes); every sample of rows and
+    # every width across the 2048-pixel segments must still give OpenCV's numbers.
+    rng = np.random.default_rng(shape[1] + 7 * mode[0] + mode[1])
+    img = rng.integers(0, 256, (*shape, 3) if color else shape, dtype=np.uint8)
+    gray = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY) if color else img
+    lap = cv2.Laplacian(gray, cv2.CV_64F)
+    band, period = mode
+    h = shape[0]
+    rows = [i for s in range(1, h - 1, period) for i in range(s, min(s + band, h - 1))]
+    got = frame_stats(img, mode=mode)
+    assert rel(got.sharpness, lap[rows].var()) < 1e-9
+    assert rel(got.brightness, gray[rows].mean()) < 1e-12
+
 # ---- YUV ------------------------------------------------------------------------------------
 def test_y_planes():
     rng = np.random.default_rng(7)
