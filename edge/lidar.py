@@ -679,8 +679,16 @@ def _range_kernel(flat, npts, min_r2, t_max, rho2_min, sect, fast, use_fast, exa
                 # every box of the camera.
                 nsub = (e - s + _SUB - 1) // _SUB
                 _sub_rects(ul, uh, vl, vh, st, s, e, rects)
+                rx0, rx1, ry0, ry1 = rects[0, 0], rects[0, 1], rects[0, 2], rects[0, 3]
+                for i in range(1, nsub):  # the run's rectangle
+                    rx0 = min(rx0, rects[i, 0])
+                    rx1 = max(rx1, rects[i, 1])
+                    ry0 = min(ry0, rects[i, 2])
+                    ry1 = max(ry1, rects[i, 3])
                 for b in range(box_start[c], box_start[c + 1]):
                     bx1, by1, bx2, by2 = boxes[b, 0], boxes[b, 1], boxes[b, 2], boxes[b, 3]
+                    if not ((bx2 > rx0) & (bx1 < rx1) & (by2 > ry0) & (by1 < ry1)):
+                        continue
                     i = 0
                     while i < nsub:
                         if not ((bx2 > rects[i, 0]) & (bx1 < rects[i, 1]) & (by2 > rects[i, 2]) & (by1 < rects[i, 3])):
