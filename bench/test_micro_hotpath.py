@@ -8,7 +8,7 @@ Each group compares ours with the usual alternatives in one run (the machine is 
 read ratios within a group, not absolute numbers across runs). Frames are 1280x768 BGR; the scan
 is a 64-beam x 2048-column spinning LiDAR (131,072 points, column-major like the sensor's packets)
 inside a tunnel, projected into the five cameras of calib/rigs/d455x5.yaml with 10 boxes each.
-Everything runs on one thread (OpenCV's pool is set to 1 thread for the comparison).
+Everything runs on one thread (OpenCV's pool and numpy's BLAS are set to 1 thread for the comparison).
 """
 
 from __future__ import annotations
@@ -31,9 +31,12 @@ W, H = 1280, 768
 
 @pytest.fixture(scope="module", autouse=True)
 def one_cv2_thread():
+    from bench.hotpath import one_blas_thread
+
     old = cv2.getNumThreads()
     cv2.setNumThreads(1)
-    yield
+    with one_blas_thread():  # the numpy baseline's matrix products too
+        yield
     cv2.setNumThreads(old)
 
 
