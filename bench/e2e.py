@@ -14,7 +14,7 @@ bundle and loaded by ``edge.detector.Detector`` with all cores, as the daemon do
 is measured with the scheduler's own ``measure_latency`` for batch 1 (round robin) and, where a
 batch-N graph was built, batch N (one batch per period), and the scheduler's ``analyze`` decides
 feasibility: ``runs per period x (worst latency + overhead) <= period x (1 - margin)`` with the
-daemon's defaults (5 Hz, margin 10 %, headroom 2 %, overhead 1 ms + the measured NV12 -> BGR
+daemon's defaults (5 Hz, margin 10 %, headroom 6 %, overhead 1 ms + the measured NV12 -> BGR
 conversion). The largest feasible row (most GMACs per frame) is "the largest model/input that
 holds 5 cameras x 5 Hz" on this machine.
 """

@@ -103,6 +103,9 @@ class FiltersSection(_Model):
     range: RangeSection = Field(default_factory=RangeSection)
     size: SizeSection = Field(default_factory=SizeSection)
     reconciler: ReconcilerConfig = Field(default_factory=ReconcilerConfig)
+    reconciler_solver: Literal["process", "inline"] = Field(
+        "process", description="where f3's factor graphs are solved: a worker process (gtsam holds the GIL while it "
+                               "optimizes, which stalls the inference thread) or inline in the pipeline thread")
     comms: CommsConfig = Field(default_factory=CommsConfig)
 
 

@@ -296,6 +296,8 @@ class Daemon:
                 self.detector.close()
             except Exception:
                 pass
+        if getattr(self, "solver", None) is not None:
+            self.solver.close()
 
     def _open(self) -> None:
         cfg = self.cfg
@@ -382,7 +384,12 @@ class Daemon:
                 self.finders[c] = RangeFinder(self.rig, [c], estimator=fr.estimator, percentile=fr.percentile, bin_m=fr.bin_m,
                                               window_bins=fr.window_bins, cluster_frac=fr.cluster_frac, cluster_min=fr.cluster_min)
         self.f2 = ColorFilter(cfg.filters.color)
-        self.f3 = Reconciler(cfg.filters.reconciler)
+        self.solver = None
+        if cfg.filters.reconciler_solver == "process":
+            from edge.reconciler import ProcessSolver
+
+            self.solver = ProcessSolver(cfg.threads.pipeline_nice)
+        self.f3 = Reconciler(cfg.filters.reconciler, solver=self.solver)
         self.f4 = CommsFilter(cfg.filters.comms)
 
         # the outbox: an existing one is checked now (schema, integrity); a new one is created when
@@ -1084,6 +1091,8 @@ class Daemon:
                     except Exception:
                         pass
         self.detector.close()
+        if self.solver is not None:
+            self.solver.close()
         atomic_write_json(self.out_dir / "summary.json", summary)
         log.info("summary written to %s", self.out_dir / "summary.json")
         return summary
@@ -1254,7 +1263,8 @@ class Daemon:
                 "f4_reports": self.n_reports,
                 "f4_objects_reported": len(self.report_latest),
             },
-            "reconciler": dict(self.f3.stats),
+            "reconciler": {**self.f3.stats, "solver": "process" if self.solver is not None else "inline",
+                           **({"solver_calls": self.solver.calls, "solver_fallbacks": self.solver.fallbacks} if self.solver else {})},
             "comms": {k: v for k, v in self.f4.stats.items()},
             "reports": {"committed_this_run": self.n_reports, "outbox": outbox_counts,
                         "outbox_path": str(self.outbox_path), "forwarder_flushed": flushed,

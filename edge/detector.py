@@ -400,7 +400,7 @@ class Detector:
         for r in sel.get("candidates", []):
             if r["key"] == sel.get("chosen"):
                 continue
-            t = f" {r['median_ms']:.1f} ms" if r.get("median_ms") is not None else ""
+            t = f" {r['median_ms']:.1f} ms:" if r.get("median_ms") is not None else ""
             parts.append(f"{r['key']} ({r['form']}){t} {r['status']}")
         return "; ".join(parts) + f" [CPU: {sel.get('host')}]"
 

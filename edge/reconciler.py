@@ -34,20 +34,28 @@ For each :class:`~edge.observation.Observation` (a detection that passed f1 and 
    observation also gets a weak ``PriorFactorPoint3`` (``point_prior_sigma_m``) at its first guess,
    so that a single bearing is well posed. Initial guess of a new object: the camera centre plus
    the ray times the LiDAR range, else the size-based range guess, else ``default_range_m``.
-   ``LevenbergMarquardtOptimizer``, then ``Marginals`` for the 3x3 covariance.
+   ``LevenbergMarquardtOptimizer``, then ``Marginals`` for the 3x3 covariance (:func:`solve`, a
+   pure function of plain arrays: the daemon runs it in a worker process, :class:`ProcessSolver`,
+   because gtsam's Python binding holds the GIL for the whole optimization, up to tens of ms,
+   during which the inference thread cannot hand over a result).
    The graph stays small: at most ``max_graph_obs`` observations per object; beyond that the
    one with the largest expected error (``d * bearing_sigma`` plus the range sigma, or plus ``d``
    when it has no range) is dropped, never the newest. The object's statistics for f4 (count,
    sums of c, g_col, g_size, g_D, a 1000-bin confidence histogram for the median) cover every
    observation ever matched.
 
-No threads, no I/O: a plain class driven by the daemon.
+No threads, no I/O in the class itself: a plain object driven by the daemon; its solver may be a
+worker process (``solver=ProcessSolver()``), results identical to the inline one.
 """
 
 from __future__ import annotations
 
+import logging
 import math
+import multiprocessing
+import os
 import secrets
+import threading
 import time
 from dataclasses import dataclass, field
 from typing import Literal
@@ -60,7 +68,9 @@ from edge.artifacts import ARTIFACTS, artifact
 from edge.observation import Observation
 from edge.poses import relative_motion
 
-__all__ = ["ReconcilerConfig", "Reconciler", "ObjectCandidate", "ReconcileResult", "CONF_BINS"]
+__all__ = ["ReconcilerConfig", "Reconciler", "ObjectCandidate", "ReconcileResult", "CONF_BINS", "solve", "ProcessSolver"]
+
+log = logging.getLogger(__name__)
 
 CONF_BINS = 1000  # confidence histogram resolution: the median is exact to 1/(2*CONF_BINS)
 
@@ -99,8 +109,8 @@ class ReconcilerConfig(BaseModel):
 
 @dataclass
 class _GraphObs:
-    pose: gtsam.Pose3  # T_world_camera
-    bearing: gtsam.Unit3  # in the camera frame
+    T_wc: np.ndarray  # (4, 4) T_world_camera
+    bearing: np.ndarray  # (3,) unit ray in the camera frame
     range_m: float  # NaN: bearing only
     stamp: float
     err: float = 0.0  # expected position error (eviction order), refreshed at each update
@@ -174,8 +184,9 @@ def _unit(v):
 class Reconciler:
     """f3 (see the module docstring). ``update(obs)`` per observation; ``objects`` holds the map."""
 
-    def __init__(self, config: ReconcilerConfig | None = None):
+    def __init__(self, config: ReconcilerConfig | None = None, solver=None):
         self.config = cfg = config or ReconcilerConfig()
+        self.solver = solver if solver is not None else solve  # problem dict -> (position, covariance) | None
         # Object ids must never repeat across daemon restarts (the outbox keys reports by id).
         self.id_prefix = cfg.id_prefix or time.strftime("%Y%m%dT%H%M%S", time.gmtime()) + "-" + secrets.token_hex(2)
         self.objects: dict[str, ObjectCandidate] = {}
@@ -183,16 +194,6 @@ class Reconciler:
         self._last_accepted: dict = {}  # gate key -> (stamp, camera, T_world_base)
         self._next: dict[int, int] = {}
         self.stats = {k: 0 for k in ("received", "invalid", "gated", "too_far", "matched", "created", "retired", "optimize_failed")}
-        self._pose_noise = gtsam.noiseModel.Diagonal.Sigmas(
-            np.array([cfg.pose_sigma_rot_rad] * 3 + [cfg.pose_sigma_trans_m] * 3)
-        )
-        self._bearing_noise = self._robust(gtsam.noiseModel.Isotropic.Sigma(2, cfg.bearing_sigma_rad))
-        self._prior_noise = gtsam.noiseModel.Isotropic.Sigma(3, cfg.point_prior_sigma_m)
-
-    def _robust(self, base):
-        if self.config.robust == "huber":
-            return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(self.config.huber_k), base)
-        return base
 
     def _range_sigma(self, r: float) -> float:
         return max(self.config.range_sigma_m, self.config.range_sigma_frac * r)
@@ -254,8 +255,8 @@ class Reconciler:
 
         self._last_accepted[key] = (obs.stamp, obs.camera, T_wb)
         gobs = _GraphObs(
-            pose=gtsam.Pose3(T_wc),
-            bearing=gtsam.Unit3(np.asarray(obs.ray_camera, dtype=np.float64)),
+            T_wc=T_wc,
+            bearing=_unit(np.asarray(obs.ray_camera, dtype=np.float64)),
             range_m=float(obs.range_m) if obs.has_range else float("nan"),
             stamp=float(obs.stamp),
         )
@@ -339,43 +340,155 @@ class Reconciler:
         cfg = self.config
         while len(ob.graph) > cfg.max_graph_obs:
             for g in ob.graph:
-                d = float(np.linalg.norm(ob.position - g.pose.translation()))
+                d = float(np.linalg.norm(ob.position - g.T_wc[:3, 3]))
                 g.err = d * cfg.bearing_sigma_rad + (self._range_sigma(g.range_m) if math.isfinite(g.range_m) else d)
             worst = max(range(len(ob.graph) - 1), key=lambda i: ob.graph[i].err)  # never the newest
             del ob.graph[worst]
 
     def _optimize(self, ob: ObjectCandidate):
         cfg = self.config
-        graph = gtsam.NonlinearFactorGraph()
-        values = gtsam.Values()
-        L = gtsam.symbol("l", 0)
-        has_range = False
-        for i, g in enumerate(ob.graph):
-            X = gtsam.symbol("x", i)
-            graph.add(gtsam.PriorFactorPose3(X, g.pose, self._pose_noise))
-            values.insert(X, g.pose)
-            if math.isfinite(g.range_m):
-                has_range = True
-                noise = self._robust(
-                    gtsam.noiseModel.Diagonal.Sigmas(np.array([cfg.bearing_sigma_rad] * 2 + [self._range_sigma(g.range_m)]))
-                )
-                graph.add(gtsam.BearingRangeFactor3D(X, L, g.bearing, g.range_m, noise))
-            else:
-                graph.add(gtsam.BearingFactor3D(X, L, g.bearing, self._bearing_noise))
-        if not has_range:
-            graph.add(gtsam.PriorFactorPoint3(L, ob.prior_center, self._prior_noise))
-        values.insert(L, ob.position)
-        params = gtsam.LevenbergMarquardtParams()
-        params.setMaxIterations(cfg.max_lm_iterations)
-        try:
-            result = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
-            p = np.asarray(result.atPoint3(L), dtype=np.float64)
-            cov = np.asarray(gtsam.Marginals(graph, result).marginalCovariance(L), dtype=np.float64)
-            if not (np.all(np.isfinite(p)) and np.all(np.isfinite(cov))):
-                raise RuntimeError("non-finite estimate")
-        except RuntimeError:
+        problem = {
+            "T_wc": np.stack([g.T_wc for g in ob.graph]),
+            "bearing": np.stack([g.bearing for g in ob.graph]),
+            "range_m": np.array([g.range_m for g in ob.graph], np.float64),
+            "range_sigma": np.array([self._range_sigma(g.range_m) if math.isfinite(g.range_m) else math.nan for g in ob.graph]),
+            "initial": np.asarray(ob.position, np.float64),
+            "prior_center": np.asarray(ob.prior_center, np.float64),
+            "sigmas": (cfg.pose_sigma_rot_rad, cfg.pose_sigma_trans_m, cfg.bearing_sigma_rad, cfg.point_prior_sigma_m),
+            "huber_k": cfg.huber_k if cfg.robust == "huber" else None,
+            "max_iterations": cfg.max_lm_iterations,
+        }
+        out = self.solver(problem)
+        if out is None:
             self.stats["optimize_failed"] += 1
             return
+        p, cov = out
         ob.position = p
         ob.covariance = (cov + cov.T) / 2.0
         ob.sigma_m = float(math.sqrt(max(float(np.linalg.eigvalsh(ob.covariance)[-1]), 0.0)))
+
+
+# ----------------------------------------------------------------------------------------------
+# the factor graph of one object, and where it is solved
+
+
+def solve(problem: dict):
+    """One object's factor graph (the module doc, step 5) from plain arrays: ``(position (3,),
+    covariance (3, 3))``, or None when the optimization fails or gives a non-finite estimate."""
+    rot, trans, bsig, psig = problem["sigmas"]
+    huber = problem["huber_k"]
+
+    def robust(base):
+        return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(huber), base) if huber else base
+
+    pose_noise = gtsam.noiseModel.Diagonal.Sigmas(np.array([rot] * 3 + [trans] * 3))
+    bearing_noise = robust(gtsam.noiseModel.Isotropic.Sigma(2, bsig))
+    graph = gtsam.NonlinearFactorGraph()
+    values = gtsam.Values()
+    L = gtsam.symbol("l", 0)
+    has_range = False
+    for i, (T, b, r, rs) in enumerate(zip(problem["T_wc"], problem["bearing"], problem["range_m"], problem["range_sigma"])):
+        X = gtsam.symbol("x", i)
+        pose = gtsam.Pose3(np.asarray(T, np.float64))
+        graph.add(gtsam.PriorFactorPose3(X, pose, pose_noise))
+        values.insert(X, pose)
+        bearing = gtsam.Unit3(np.asarray(b, np.float64))
+        if math.isfinite(r):
+            has_range = True
+            noise = robust(gtsam.noiseModel.Diagonal.Sigmas(np.array([bsig, bsig, rs])))
+            graph.add(gtsam.BearingRangeFactor3D(X, L, bearing, float(r), noise))
+        else:
+            graph.add(gtsam.BearingFactor3D(X, L, bearing, bearing_noise))
+    if not has_range:
+        graph.add(gtsam.PriorFactorPoint3(L, np.asarray(problem["prior_center"], np.float64),
+                                          gtsam.noiseModel.Isotropic.Sigma(3, psig)))
+    values.insert(L, np.asarray(problem["initial"], np.float64))
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(int(problem["max_iterations"]))
+    try:
+        result = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
+        p = np.asarray(result.atPoint3(L), dtype=np.float64)
+        cov = np.asarray(gtsam.Marginals(graph, result).marginalCovariance(L), dtype=np.float64)
+    except RuntimeError:
+        return None
+    if not (np.all(np.isfinite(p)) and np.all(np.isfinite(cov))):
+        return None
+    return p, cov
+
+
+def _serve(conn, nice_increment: int) -> None:
+    """The worker process: solve each problem it is sent until it gets None or the pipe closes."""
+    if nice_increment > 0:
+        try:
+            os.nice(nice_increment)
+        except OSError:
+            pass
+    while True:
+        try:
+            problem = conn.recv()
+        except (EOFError, OSError):
+            return
+        if problem is None:
+            return
+        try:
+            conn.send(solve(problem))
+        except Exception as exc:  # never let one bad problem kill the worker
+            conn.send(exc)
+
+
+class ProcessSolver:
+    """:func:`solve` in a worker process (``spawn``), called like ``solve`` itself.
+
+    Why: gtsam's Python binding does not release the GIL while it optimizes (measured: another
+    Python thread makes ~1 % of its progress during an ``optimize()``), so an f3 update of tens of
+    ms in the pipeline thread held up the inference thread's hand-over of every result in that
+    window and stretched the gaps of the rate guarantee. In a worker, the pipeline thread waits on
+    a pipe (which releases the GIL) and the C++ runs outside this process's GIL; the worker runs
+    ``nice_increment`` above the daemon, like the pipeline thread. If the worker dies, the call
+    falls back to solving inline (counted in ``fallbacks``, logged once); results are identical.
+    """
+
+    def __init__(self, nice_increment: int = 5):
+        ctx = multiprocessing.get_context("spawn")
+        self._conn, child = ctx.Pipe()
+        self._proc = ctx.Process(target=_serve, args=(child, int(nice_increment)), name="f3-solver", daemon=True)
+        self._proc.start()
+        child.close()
+        self._lock = threading.Lock()
+        self.calls = 0
+        self.fallbacks = 0
+        self._dead = False
+
+    def __call__(self, problem: dict):
+        with self._lock:
+            self.calls += 1
+            if not self._dead:
+                try:
+                    self._conn.send(problem)
+                    out = self._conn.recv()
+                    if isinstance(out, Exception):
+                        raise out
+                    return out
+                except (EOFError, BrokenPipeError, ConnectionResetError, OSError) as exc:
+                    self._dead = True
+                    log.warning("f3 solver process is gone (%s): solving inline from now on", exc)
+            self.fallbacks += 1
+        return solve(problem)
+
+    @property
+    def alive(self) -> bool:
+        return not self._dead and self._proc.is_alive()
+
+    def close(self, timeout: float = 5.0) -> None:
+        with self._lock:
+            if not self._dead:
+                try:
+                    self._conn.send(None)
+                except (BrokenPipeError, OSError):
+                    pass
+            self._dead = True
+        self._proc.join(timeout)
+        if self._proc.is_alive():
+            self._proc.terminate()
+            self._proc.join(1.0)
+        self._conn.close()

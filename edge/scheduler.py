@@ -101,7 +101,8 @@ class RateConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
     hz: float = Field(5.0, gt=0, le=100, description="inferences per second per camera that are guaranteed")
     margin: float = Field(0.1, ge=0, lt=0.9, description="fraction of the period kept free for latency variation")
-    headroom: float = Field(0.02, ge=0, le=0.5, description="schedule this much faster than hz, so the achieved rate is >= hz")
+    headroom: float = Field(0.06, ge=0, le=0.5, description="schedule this much faster than hz: the achieved rate is >= hz and "
+                            "the gap bar (1/hz + tolerance) leaves room for the latency variation of a loaded machine")
     jitter_tolerance_ms: float | None = Field(
         None, ge=0, description="allowed excess of a gap over 1/hz; null: 10 % of the period (20 ms at 5 Hz)"
     )
@@ -341,13 +342,28 @@ def _advice(n: int, cfg: RateConfig, opt: PlanOption, input_wh: tuple[int, int] 
     return out
 
 
+def _auto_plan(options: dict[str, PlanOption], tolerance_s: float) -> str:
+    """Round robin, unless the batch plan is feasible and saves more than the jitter tolerance per
+    period (a real batch-N graph), or round robin is infeasible and batch has more slack. Why the
+    bias: in round robin a camera's gap varies with *one* run's latency; in a batch with the batch's,
+    which on a loaded machine varies by several times as much."""
+    rr, bt = options.get("round_robin"), options.get("batch")
+    if rr is None:
+        return "batch"
+    if bt is None:
+        return "round_robin"
+    if rr.feasible:
+        return "batch" if bt.feasible and bt.slack_s - rr.slack_s > tolerance_s else "round_robin"
+    return "batch" if bt.slack_s > rr.slack_s else "round_robin"
+
+
 def analyze(latency: Mapping[int, LatencyStats], n_cameras: int, cfg: RateConfig, mode: str = "strict",
             input_wh: tuple[int, int] | None = None) -> PlanAnalysis:
     """Feasibility of each measurable plan for ``n_cameras`` (see the module doc).
 
     ``latency[1]`` (batch 1) gives the round-robin plan, ``latency[n_cameras]`` the batch plan.
-    ``auto`` picks the feasible plan with the most slack (round robin on a tie: lower latency per
-    frame); with none feasible, the one with the least deficit.
+    ``auto``: :func:`_auto_plan` (round robin unless batch saves more than the jitter tolerance);
+    with none feasible, the one with the least deficit.
     """
     if n_cameras < 1:
         raise ValueError("the scheduler needs at least one camera")
@@ -372,7 +388,7 @@ def analyze(latency: Mapping[int, LatencyStats], n_cameras: int, cfg: RateConfig
             raise ValueError(f"plan {cfg.plan!r} was not measured (measured: {', '.join(options)})")
         chosen = cfg.plan
     else:
-        chosen = max(options, key=lambda k: (options[k].slack_s, k == "round_robin"))
+        chosen = _auto_plan(options, cfg.tolerance_s)
     opt = options[chosen]
     advice = [] if opt.feasible else _advice(n_cameras, cfg, opt, input_wh)
     return PlanAnalysis(n_cameras, cfg.hz, cfg.period_s, T, cfg.margin, cfg.tolerance_s, mode, options, chosen,

@@ -22,7 +22,7 @@ detector:
 rate:
   hz: 5.0                       # guaranteed inferences per second per camera
   margin: 0.1                   # fraction of each period kept free for latency variation
-  headroom: 0.02                # schedule 2 % faster than hz, so the achieved rate is >= hz
+  headroom: 0.06                # schedule 6 % faster than hz: rate >= hz, and room for latency variation in the gap bar
   jitter_tolerance_ms: null     # allowed excess of a gap over 1/hz; null: 10 % of the period (20 ms)
   plan: auto                    # auto | round_robin (batch 1 in turn) | batch (one batch of N)
   overhead_ms: 1.0              # per inference beyond the measured latency (hand-off)
@@ -142,6 +142,7 @@ filters:
     default_range_m: 5.0
     max_lm_iterations: 30
     id_prefix: null
+  reconciler_solver: process    # f3's factor graphs in a worker process (gtsam holds the GIL while it optimizes) | inline
   comms:                        # f4 (docs/pipeline.md)
     robot_id: robot             # overridden by the top-level robot_id when that is set
     min_observations: 2

@@ -12,8 +12,8 @@ from bench.e2e import feasibility_rows, largest_feasible, max_rate_hz, rate_and_
 from bench.report import feasibility_table
 from edge.scheduler import LatencyStats, RateConfig
 
-# the daemon's defaults: 5 Hz, headroom 2 %, margin 10 %, overhead 1 ms
-T = 1.0 / (5.0 * 1.02)
+# the daemon's defaults: 5 Hz, headroom 6 %, margin 10 %, overhead 1 ms
+T = 1.0 / (5.0 * 1.06)
 BUDGET = T * 0.9
 
 
@@ -34,7 +34,7 @@ def test_round_robin_feasible_hand_computed():
     assert r["busy_ms"] == pytest.approx(1e3 * busy)
     assert r["budget_ms"] == pytest.approx(1e3 * BUDGET)
     assert r["slack_ms"] == pytest.approx(1e3 * (BUDGET - busy))
-    assert r["max_rate_hz"] == pytest.approx(0.9 / (busy * 1.02))
+    assert r["max_rate_hz"] == pytest.approx(0.9 / (busy * 1.06))
     assert r["options"]["round_robin"]["median_ms"] == pytest.approx(28.0)
 
 
@@ -48,10 +48,10 @@ def test_infeasible_and_advice():
 
 def test_batch_plan_chosen_when_it_has_more_slack():
     m = {"model": "m", "imgsz": (1280, 768), "gmacs": 10.0,
-         "latency": {1: lat([33, 34]), 5: batch_lat(5, [118, 120])}}
+         "latency": {1: lat([31, 32]), 5: batch_lat(5, [118, 120])}}
     (r,) = feasibility_rows([m])
     rr, bt = r["options"]["round_robin"], r["options"]["batch"]
-    assert rr["busy_ms"] == pytest.approx(5 * (33.95 + 1.0)) and rr["feasible"] is True  # p95 of (33, 34)
+    assert rr["busy_ms"] == pytest.approx(5 * (31.95 + 1.0)) and rr["feasible"] is True  # p95 of (31, 32)
     assert bt["busy_ms"] == pytest.approx(119.9 + 5 * 1.0) and bt["feasible"] is True  # p95 of (118, 120)
     assert r["plan"] == "batch" and r["busy_ms"] == pytest.approx(124.9)
 
@@ -61,7 +61,7 @@ def test_extra_overhead_and_rate_config():
     (a,) = feasibility_rows([m])
     (b,) = feasibility_rows([m], extra_overhead_ms=5.0)
     assert b["busy_ms"] - a["busy_ms"] == pytest.approx(25.0)
-    assert a["feasible"] and not b["feasible"]  # 155 ms vs 180 ms against a 176.5 ms budget
+    assert a["feasible"] and not b["feasible"]  # 155 ms vs 180 ms against a 169.8 ms budget
     (c,) = feasibility_rows([m], n_cameras=3, rate_cfg=RateConfig(hz=10.0, margin=0.0, headroom=0.0))
     assert c["budget_ms"] == pytest.approx(100.0) and c["busy_ms"] == pytest.approx(93.0) and c["feasible"]
 
@@ -79,7 +79,7 @@ def test_largest_feasible_and_ordering():
         {"model": "n", "imgsz": (640, 384), "gmacs": 1.1, "latency": {1: lat([10])}},
         {"model": "n", "imgsz": (1280, 768), "gmacs": 4.4, "latency": {1: lat([30])}},
         {"model": "s", "imgsz": (1280, 768), "gmacs": 15.0, "latency": {1: lat([50])}},
-        {"model": "m6", "imgsz": (640, 384), "gmacs": 12.0, "latency": {1: lat([33])}},
+        {"model": "m6", "imgsz": (640, 384), "gmacs": 12.0, "latency": {1: lat([32])}},
     ]
     rows = feasibility_rows(ms)
     assert [r["gmacs"] for r in rows] == [15.0, 12.0, 4.4, 1.1]

@@ -32,9 +32,9 @@ def err(text: str) -> str:
 
 def test_minimal_config_has_the_documented_defaults():
     c = parse_config(MIN)
-    assert c.mode == "strict" and c.rate.hz == 5.0 and c.rate.margin == 0.1 and c.rate.headroom == 0.02
+    assert c.mode == "strict" and c.rate.hz == 5.0 and c.rate.margin == 0.1 and c.rate.headroom == 0.06
     assert c.rate.tolerance_s == pytest.approx(0.02)  # 10 % of 200 ms
-    assert c.rate.sched_period_s == pytest.approx(1 / 5.1)
+    assert c.rate.sched_period_s == pytest.approx(1 / 5.3)
     assert c.window.capacity == 8 and c.window.sharpness == "fast"
     assert c.detector.target == "cpu" and c.metrics.host == "127.0.0.1"
     assert c.transport.enabled is False and c.transport.endpoint == "tcp://127.0.0.1:5599"

@@ -325,3 +325,40 @@ def test_max_objects_retires_the_least_recently_updated():
         rec.update(observe(np.array([8.0, y, 0.5]), CUBE, pose_at(0.0), "front", float(i)))
     assert len(rec.objects) == 2 and rec.stats["retired"] == 1
     assert all(o.first_stamp > 0 for o in rec.objects.values())
+
+
+def test_the_worker_process_solver_gives_the_inline_results():
+    """The daemon solves f3's factor graphs in a worker process (gtsam holds the GIL while it
+    optimizes); the same observations give the same objects, bit for bit, either way."""
+    from edge.reconciler import ProcessSolver, Reconciler, ReconcilerConfig
+
+    rng = np.random.default_rng(5)
+    objects = [((6.0, 2.0, 0.3), BACKPACK), ((9.0, -3.0, 0.2), DRILL), ((12.0, 1.5, 0.5), HELMET)]
+    stream = []
+    for i in range(40):  # every fourth observation without a range: bearing-only factors too
+        t = 0.2 * i
+        for p, label in objects:
+            o = observe(np.asarray(p), label, pose_at(t), "front", t, rng, with_range=i % 4 != 0)
+            if o is not None:
+                stream.append(o)
+    inline = Reconciler(ReconcilerConfig(id_prefix="t"))
+    solver = ProcessSolver()
+    try:
+        worker = Reconciler(ReconcilerConfig(id_prefix="t"), solver=solver)
+        for o in stream:
+            a, b = inline.update(o), worker.update(o)
+            assert (a.accepted, a.reason, a.object_id) == (b.accepted, b.reason, b.object_id)
+        assert inline.objects.keys() == worker.objects.keys() and len(inline.objects) >= 2
+        for k, ob in inline.objects.items():
+            np.testing.assert_array_equal(ob.position, worker.objects[k].position)
+            np.testing.assert_array_equal(ob.covariance, worker.objects[k].covariance)
+        assert solver.calls > 0 and solver.fallbacks == 0 and solver.alive
+        # a worker that dies: the calls go on inline, counted
+        solver._proc.kill()
+        solver._proc.join(5)
+        more = Reconciler(ReconcilerConfig(id_prefix="u"), solver=solver)
+        for o in stream[:5]:
+            more.update(o)
+        assert solver.fallbacks >= 1 and not solver.alive and len(more.objects) >= 1
+    finally:
+        solver.close()

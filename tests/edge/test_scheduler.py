@@ -143,11 +143,14 @@ def test_analysis_numbers_round_robin_feasible():
 
 def test_analysis_prefers_batch_when_it_is_cheaper():
     cfg = RateConfig()
-    a = analyze({1: LatencyStats(1, [0.034]), 5: LatencyStats(5, [0.100])}, 5, cfg)
-    assert a.options["round_robin"].feasible  # 5 x 35 = 175 ms <= 176.5 ms, but with 1.5 ms of slack
+    a = analyze({1: LatencyStats(1, [0.032]), 5: LatencyStats(5, [0.100])}, 5, cfg)
+    assert a.options["round_robin"].feasible  # 5 x 33 = 165 ms <= 169.8 ms, but with 4.8 ms of slack
     assert a.options["batch"].feasible
-    assert a.chosen == "batch"
-    assert a.slot_s == pytest.approx(1 / (5 * 1.02))
+    assert a.chosen == "batch"  # 105 ms: saves 60 ms a period, more than the 20 ms jitter tolerance
+    assert a.slot_s == pytest.approx(1 / (5 * 1.06))
+    # a batch that saves less than the tolerance: round robin, whose gaps vary with one run's latency
+    b = analyze({1: LatencyStats(1, [0.020]), 5: LatencyStats(5, [0.095])}, 5, cfg)
+    assert b.options["batch"].slack_s > b.options["round_robin"].slack_s and b.chosen == "round_robin"
 
 
 def test_infeasible_plan_explains_the_options():
@@ -155,11 +158,11 @@ def test_infeasible_plan_explains_the_options():
     a = analyze({1: LatencyStats(1, [0.050])}, 5, cfg, "strict", input_wh=(1280, 768))
     assert not a.feasible and not a.guarantee
     adv = " ".join(a.advice)
-    # budget 176.5 ms / 5 cameras - 1 ms overhead = 34.3 ms per inference
-    assert "<= 34.3 ms" in adv
-    assert "at most 3 fit" in adv  # 176.5 // 51
-    # lower rate: 0.9 / (5 x 0.051 x 1.02) = 3.46 Hz
-    assert "at most 3.46 Hz" in adv
+    # budget 169.8 ms (period 188.7 ms at 6 % headroom, 10 % margin) / 5 cameras - 1 ms overhead = 33.0 ms
+    assert "<= 33.0 ms" in adv
+    assert "at most 3 fit" in adv  # 169.8 // 51
+    # lower rate: 0.9 / (5 x 0.051 x 1.06) = 3.33 Hz, floored to the hundredth
+    assert "at most 3.32 Hz" in adv
     assert "smaller input" in adv and "best-effort" in adv
     assert "refuses to start" in "\n".join(a.lines())
     be = analyze({1: LatencyStats(1, [0.050])}, 5, cfg, "best-effort")
@@ -215,7 +218,7 @@ def test_five_cameras_hold_5hz_for_60_s_with_jittery_latency():
     for c in CAMS:
         m = s["cameras"][c]
         assert m["achieved_hz"] >= 5.0 and m["max_gap_ms"] <= 220.0
-        assert 300 <= m["inferences"] <= 310
+        assert abs(m["inferences"] - 60.0 * 5.0 * (1 + sched.cfg.headroom)) <= 5
     # slots are released on time: every regular run starts within one worst latency of its release
     starts = np.array([t for t, _ in det.calls])
     assert np.all(np.diff(starts) >= sched.slot_s - 0.0081)  # never closer than a slot minus jitter
@@ -328,7 +331,7 @@ def test_batch_plan_runs_one_batch_per_period():
     run_for(sched, clock, 10.0)
     assert all(len(c) == 5 for _, c in det.calls)
     s = sched.summary()
-    assert s["runs"] == s["slots"] == len(det.calls) and s["runs"] == pytest.approx(10.0 * 5 * 1.02, abs=1.5)
+    assert s["runs"] == s["slots"] == len(det.calls) and s["runs"] == pytest.approx(10.0 * 5 * (1 + sched.cfg.headroom), abs=1.5)
     check_bar(results, CAMS, 0.0, 1e9)
 
 
