@@ -216,7 +216,7 @@ class Detector:
         graph: str | None = None,
         size: tuple[int, int] | None = None,
         isa=None,
-        selection_runs: int = 5,
+        selection_runs: int = 9,
     ):
         if target not in TARGETS:
             raise UserError(f"unknown detector target {target!r}; use one of {', '.join(TARGETS)}")
@@ -357,41 +357,57 @@ class Detector:
             f"(it has: {', '.join(graphs)}); rebuild it with edge-export build --targets ..."
         )
 
+    #: candidates within this factor of the fastest median count as equally fast (timing noise): of
+    #: those, the most accurate is taken (the fp32 graph on a tie)
+    SPEED_TIE = 1.05
+
     def _fastest(self, keys, open_graph, runs: int):
-        """Open and time each candidate (median of ``runs`` after two warm-ups); keep the fastest."""
+        """Open every candidate, time them interleaved (two warm-ups each, then ``runs`` rounds of one
+        run of each, so load that comes and goes hits all alike), keep the fastest: of those within
+        ``SPEED_TIE`` of the fastest median, the most accurate."""
         rows = {r["key"]: r for r in self.selection.get("candidates", [])}
-        best = None
-        for key in keys:
-            entry, runner, shapes = open_graph(key)
-            dtype = np.uint8 if entry.input_format == "uint8_nhwc" else np.float32
-            x = np.full(shapes[0], 114 if dtype == np.uint8 else 114 / 255.0, dtype)
-            ts = []
-            for i in range(2 + max(1, runs)):
-                t0 = time.perf_counter()
-                runner.run(x)
-                if i >= 2:
-                    ts.append(time.perf_counter() - t0)
-            ms = 1e3 * float(np.median(ts))
-            if key in rows:
-                rows[key]["median_ms"] = round(ms, 3)
-            if best is None or ms < best[0]:
-                if best is not None:
-                    best[2].close()
-                best = (ms, entry, runner, shapes, key)
-            else:
-                runner.close()
-        ms, entry, runner, shapes, key = best
-        for k in keys:
-            if k in rows:
-                rows[k]["status"] = "chosen" if k == key else "slower"
-        fp32 = next((rows[k] for k in keys if k in rows and rows[k]["precision"] == "fp32"), None)
+        opened = []
+        try:
+            for key in keys:
+                entry, runner, shapes = open_graph(key)
+                dtype = np.uint8 if entry.input_format == "uint8_nhwc" else np.float32
+                x = np.full(shapes[0], 114 if dtype == np.uint8 else 114 / 255.0, dtype)
+                opened.append([key, entry, runner, shapes, x, []])
+            for _ in range(2):
+                for o in opened:
+                    o[2].run(o[4])
+            for _ in range(max(1, runs)):
+                for o in opened:
+                    t0 = time.perf_counter()
+                    o[2].run(o[4])
+                    o[5].append(time.perf_counter() - t0)
+        except BaseException:
+            for o in opened:
+                o[2].close()
+            raise
+        med = {o[0]: 1e3 * float(np.median(o[5])) for o in opened}
+        fastest = min(med.values())
+        acc = {o[0]: (o[1].accuracy.map50 if o[1].accuracy is not None else -1.0, o[1].precision == "fp32") for o in opened}
+        tied = [k for k in med if med[k] <= self.SPEED_TIE * fastest]
+        key = max(tied, key=lambda k: (acc[k], -med[k]))
+        chosen = next(o for o in opened if o[0] == key)
+        for o in opened:
+            if o is not chosen:
+                o[2].close()
+            if o[0] in rows:
+                rows[o[0]]["median_ms"] = round(med[o[0]], 3)
+                rows[o[0]]["status"] = "chosen" if o[0] == key else ("as fast, less accurate" if o[0] in tied else "slower")
+        ms = med[key]
+        fp32 = next((k for k in med if rows.get(k, {}).get("precision") == "fp32"), None)
+        entry = chosen[1]
         if entry.precision == "fp32":
-            self.selection["reason"] = "fastest on this CPU (no INT8 form right for it is faster)"
-        elif fp32 is not None and fp32.get("median_ms"):
-            self.selection["reason"] = f"fastest on this CPU ({fp32['median_ms'] / ms:.2f}x the fp32 graph)"
+            self.selection["reason"] = ("fastest on this CPU (no INT8 form right for it is faster)" if ms == fastest else
+                                        f"as fast as the fastest within {100 * (self.SPEED_TIE - 1):.0f} % and more accurate")
+        elif fp32 is not None:
+            self.selection["reason"] = f"fastest on this CPU ({med[fp32] / ms:.2f}x the fp32 graph)"
         else:
             self.selection["reason"] = "fastest on this CPU"
-        return entry, runner, shapes
+        return entry, chosen[2], chosen[3]
 
     def selection_line(self) -> str:
         """One line: what was chosen, why, and what was not."""

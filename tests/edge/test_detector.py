@@ -779,8 +779,12 @@ def test_cpu_target_times_every_form_right_for_a_vnni_cpu(forms_bundle):
     det = Detector(forms_bundle, threads=1, isa=VNNI)
     timed = [r for r in det.selection["candidates"] if "median_ms" in r]
     assert {r["key"] for r in timed} == {"reference", "cpu", "cpu_u8u8"}
-    chosen = next(r for r in timed if r["key"] == det.graph_key)
-    assert chosen["median_ms"] == min(r["median_ms"] for r in timed), timed  # (rounded medians may tie)
+    # the fastest, or one within 5 % of it that is more accurate (timing noise must not pick the
+    # less accurate of two equally fast graphs): here the graphs compute the same, so the choice is
+    # the most accurate one among those within 5 % of the fastest median
+    fastest = min(r["median_ms"] for r in timed)
+    tied = [r for r in timed if r["median_ms"] <= 1.05 * fastest + 1e-3]
+    assert det.graph_key == max(tied, key=lambda r: r["map50"])["key"], timed
 
 
 def test_an_int8_form_the_bundle_does_not_vouch_for_is_skipped(forms_bundle):
