@@ -595,19 +595,26 @@ def run(args) -> int:
     from bench.blocks import readme_blocks, update_blocks
 
     readme = Path(args.readme) if args.readme else Path(__file__).resolve().parents[1] / "README.md"
-    res_dir = Path(args.results) if args.results else default_results_dir()
-    rj = res_dir / "results.json"
-    if rj.is_file():
+    if args.results:
+        dirs = [Path(args.results)]
+        if not (dirs[0] / "results.json").is_file():
+            raise UserError(f"--results {dirs[0]}: no results.json there; run 'edge-bench run' first (or give another folder)")
+    else:  # every machine's full run, newest first: the README states its figures per machine
+        dirs = [p.parent for p in sorted(default_results_dir().parent.glob("*/results.json"))]
+    sections = []
+    for d in dirs:
+        rj = d / "results.json"
         try:
             results = json.loads(rj.read_text())
         except (OSError, json.JSONDecodeError) as exc:
             raise UserError(f"{rj}: not readable JSON ({exc}); rerun 'edge-bench run'") from None
-        update_readme(readme, readme_section(results, res_dir, readme.parent))
-        print(f"updated the bench block of {readme} from {rj}")
-    elif args.results:
-        raise UserError(f"--results {res_dir}: no results.json there; run 'edge-bench run' first (or give another folder)")
+        sections.append((results.get("created_utc", ""), readme_section(results, d, readme.parent)))
+    if sections:
+        sections.sort(key=lambda t: t[0], reverse=True)
+        update_readme(readme, "\n".join(text for _, text in sections))
+        print(f"updated the bench block of {readme} from {len(sections)} machine(s)")
     else:
-        print(f"no benchmark results for this machine ({res_dir}): the bench block is left as it is")
+        print(f"no benchmark results under {default_results_dir().parent}: the bench block is left as it is")
     if not readme.is_file():
         raise UserError(f"--readme {readme}: no such file")
     changed = update_blocks(readme, readme_blocks(readme))
