@@ -10,6 +10,7 @@ lost more mAP50 points than allowed. Everything is written into a temporary fold
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import logging
 import os
@@ -52,6 +53,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     t.add_argument("--batch", type=int, default=8, metavar="B", help="fine-tune batch size (default 8)")
     t.add_argument("--crop", type=int, nargs=2, metavar=("W", "H"), help="fine-tune on native-scale crops of this size (faster on CPUs)")
     t.add_argument("--lr0", type=float, metavar="LR", help="fine-tune initial learning rate (default: models' default)")
+    t.add_argument("--distill", action=argparse.BooleanOptionalAction, default=True,
+                   help="the fine-tunes also learn the unpruned original's head outputs (models.distill; default on)")
+    t.add_argument("--distill-weight", type=float, default=1.0, metavar="W",
+                   help="weight of the distillation loss against the label loss (default 1.0)")
     t.add_argument("--workers", type=int, default=2, metavar="K", help="data loading threads (default 2)")
     t.add_argument("--val-images", type=int, metavar="N", help="evaluate on the first N val images only")
     t.add_argument("--max-drop", type=float, metavar="POINTS", help="fail if a deliverable stage's mAP50 is more than POINTS (x100) below the original's")
@@ -115,6 +120,8 @@ def check_args(args) -> dict:
         raise UserError("--targets selects INT8 graphs; add --int8")
     if args.epochs < 0:
         raise UserError(f"--epochs {args.epochs}: must be >= 0")
+    if not args.distill_weight >= 0:
+        raise UserError(f"--distill-weight {args.distill_weight}: must be >= 0")
     if args.epochs and not args.data:
         raise UserError("--epochs fine-tunes on a dataset: give --data DATA.yaml")
     if args.epochs and args.prune_size is None and args.prune_macs is None and not args.relu:
@@ -359,7 +366,7 @@ def _probe(path: Path):
     return sess.run(None, {name: x})[0]
 
 
-def _finetune(model, args, data, work: Path, tag: str):
+def _finetune(model, args, data, work: Path, tag: str, teacher=None):
     from models.train import train
 
     for p in model.parameters():  # a model that came out of an EMA has requires_grad off
@@ -367,6 +374,8 @@ def _finetune(model, args, data, work: Path, tag: str):
     kw = {}
     if args.lr0 is not None:
         kw["lr0"] = args.lr0
+    if teacher is not None:
+        kw.update(teacher=teacher, distill_weight=args.distill_weight)
     res = train(model, data, imgsz=tuple(args.imgsz), epochs=args.epochs, out=work / f"finetune-{tag}", batch=args.batch,
                 crop=tuple(args.crop) if args.crop else None, workers=args.workers, seed=args.seed,
                 final_eval=False, val_images=args.val_images, progress=True,
@@ -396,6 +405,8 @@ def build(args) -> Path:
     data = checked["data"]
     model = models.load_model(args.weights, cfg=args.cfg, nc=args.nc)
     imgsz = check_imgsz(model, args.imgsz)
+    # the unpruned original teaches the recovery fine-tunes (its own copy: pruning works in place)
+    teacher = copy.deepcopy(model).eval() if args.epochs and args.distill else None
     if data is not None and data.nc != model.nc:
         raise UserError(f"--data {args.data}: {data.nc} classes but the model has nc={model.nc}; give the model's dataset")
     if data is not None:
@@ -421,7 +432,7 @@ def build(args) -> Path:
                 notes.append(f"pruning removed {res.achieved:.1%} of the {res.by} for a target of {res.target:.1%}: "
                              f"with --round-to {args.round_to} the steps are coarse on this model")
             if args.epochs:
-                model = _finetune(model, args, data, work, "pruning")
+                model = _finetune(model, args, data, work, "pruning", teacher)
                 stages.add_torch("pruned + fine-tune", model, checked=not args.relu)
             _check_drop(stages, args.max_drop)
         n_swapped = 0
@@ -429,7 +440,7 @@ def build(args) -> Path:
             model, n_swapped = swap_to_relu(model)
             stages.add_torch("ReLU", model, checked=not args.epochs)
             if args.epochs:
-                model = _finetune(model, args, data, work, "relu")
+                model = _finetune(model, args, data, work, "relu", teacher)
                 stages.add_torch("ReLU + fine-tune", model, checked=True)
             _check_drop(stages, args.max_drop)
         model.eval()
@@ -581,7 +592,9 @@ def build(args) -> Path:
             "data": str(Path(args.data).resolve()) if args.data else None,
             "pruning": prune_info,
             "relu": {"swapped_modules": n_swapped} if args.relu else None,
-            "finetune": {"epochs": args.epochs, "batch": args.batch, "crop": args.crop, "lr0": args.lr0, "seed": args.seed} if args.epochs else None,
+            "finetune": {"epochs": args.epochs, "batch": args.batch, "crop": args.crop, "lr0": args.lr0, "seed": args.seed,
+                         "distill": {"teacher": "the unpruned original (SiLU)", "weight": args.distill_weight} if teacher is not None else None}
+            if args.epochs else None,
             "calibration": calib_info,
             "int8_precision": int8_choice,
             "export": {"exporter": "torchscript", "opset": args.opset, "onnx_vs_torch": exp["diff"], "image_input": args.image_input,
@@ -622,7 +635,8 @@ def _settings(args, prune_info, n_swapped, calib_info, targets, int8_choice=None
     if args.relu:
         s["activation"] = f"SiLU -> ReLU ({n_swapped} modules)"
     if args.epochs:
-        s["fine-tune"] = f"{args.epochs} epochs per recovery stage, batch {args.batch}" + (f", crops {args.crop[0]}x{args.crop[1]}" if args.crop else "")
+        s["fine-tune"] = (f"{args.epochs} epochs per recovery stage, batch {args.batch}" + (f", crops {args.crop[0]}x{args.crop[1]}" if args.crop else "")
+                          + (f", distilled from the original (weight {args.distill_weight:g})" if args.distill else ", no distillation"))
     if calib_info:
         s["calibration"] = f"MinMax over {calib_info['images']} letterboxed images from {calib_info['source']}"
         s["INT8 targets"] = ", ".join(targets)

@@ -254,7 +254,7 @@ def _check_settings(model, cfg: DataConfig, *, imgsz, crop, epochs, optimizer, l
 
 def _train(model, data, *, imgsz, epochs, out, batch, crop, optimizer, lr0, schedule, hyp, workers, seed, patience,
            val_images, val_every, final_eval, progress, provenance, _resume_state, dev, amp, channels_last, sync_bn,
-           world) -> TrainResult:
+           world, teacher=None, distill_weight: float = 1.0) -> TrainResult:
     import torch
 
     import models
@@ -289,6 +289,17 @@ def _train(model, data, *, imgsz, epochs, out, batch, crop, optimizer, lr0, sche
     nb = len(loader)
     train_size = crop or imgsz
     loss_fn = DetectionLoss(model, train_size, hyp.loss())
+    distill = None
+    if teacher is not None:  # the recovery fine-tunes: the original teaches its pruned / ReLU copy
+        from models.distill import DistillLoss, check_teacher, teacher_outputs
+
+        check_teacher(teacher, model)
+        teacher.to(device=dev, dtype=torch.float32).eval()
+        for p in teacher.parameters():
+            p.requires_grad_(False)
+        if channels_last:
+            teacher.to(memory_format=torch.channels_last)
+        distill = DistillLoss(loss_fn, distill_weight)
 
     accumulate = max(round(hyp.nbs / global_batch), 1)
     weight_decay = hyp.weight_decay * global_batch * accumulate / hyp.nbs
@@ -336,6 +347,7 @@ def _train(model, data, *, imgsz, epochs, out, batch, crop, optimizer, lr0, sche
         "epochs": epochs, "hyp": dataclasses.asdict(hyp),
         "world_size": world.world_size, "device": dev.type, "amp": amp or "off", "channels_last": bool(channels_last),
         "sync_bn": bool(sync_bn and world.distributed),
+        "distill": None if teacher is None else {"weight": float(distill_weight), "on": "raw head outputs per level"},
         **(provenance or {}),
     }
     if main:
@@ -354,6 +366,7 @@ def _train(model, data, *, imgsz, epochs, out, batch, crop, optimizer, lr0, sche
         loader.set_epoch(epoch)
         t_epoch = time.perf_counter()
         mloss = torch.zeros(3)
+        mkd = 0.0  # the distillation loss's mean over the epoch (gained, per image)
         n_img = 0
         pbar = tqdm(loader, total=nb, desc=f"epoch {epoch + 1}/{epochs}", unit="batch", disable=not progress,
                     file=sys.stderr, dynamic_ncols=True)
@@ -383,7 +396,12 @@ def _train(model, data, *, imgsz, epochs, out, batch, crop, optimizer, lr0, sche
             with sync:
                 with dd.autocast(dev, amp):
                     preds = net(x)
+                    t_raw = teacher_outputs(teacher, x) if distill is not None else None
                 loss, parts = loss_fn(preds, torch.from_numpy(b.targets))
+                if distill is not None:
+                    kd, kd_parts = distill(preds, t_raw)
+                    loss = loss + kd
+                    mkd = (mkd * i + float(kd_parts.sum())) / (i + 1)
                 # (with fp16 an overflow in the forward pass is the GradScaler's: it skips the step)
                 if amp != "fp16" and not torch.isfinite(loss):
                     raise RuntimeError(f"training diverged at epoch {epoch}, batch {i}: loss {loss.item()} "
@@ -402,6 +420,7 @@ def _train(model, data, *, imgsz, epochs, out, batch, crop, optimizer, lr0, sche
             mloss = (mloss * i + parts.cpu()) / (i + 1)
             n_img += len(b)
             pbar.set_postfix(box=f"{mloss[0]:.4f}", obj=f"{mloss[1]:.4f}", cls=f"{mloss[2]:.4f}",
+                             **({"kd": f"{mkd:.4f}"} if distill is not None else {}),
                              targets=len(b.targets), refresh=False)
         pbar.close()
         t_train = time.perf_counter() - t_epoch
@@ -411,6 +430,8 @@ def _train(model, data, *, imgsz, epochs, out, batch, crop, optimizer, lr0, sche
 
         row = {"epoch": epoch + 1, "train_box": float(mloss[0]), "train_obj": float(mloss[1]),
                "train_cls": float(mloss[2]), "train_loss": float(mloss.sum())}
+        if distill is not None:
+            row["train_distill"] = mkd
         do_val = (epoch + 1) % max(1, val_every) == 0 or epoch + 1 == epochs
         if do_val:
             vals = [float("nan")] * 3
@@ -479,7 +500,8 @@ def train(model, data, *, imgsz: tuple[int, int], epochs: int, out, batch: int =
           workers: int = 2, seed: int = 0, patience: int = 0, val_images: int | None = None,
           val_every: int = 1, final_eval: bool = True, threads: int | None = None, progress: bool = True,
           provenance: dict | None = None, device: str = "auto", amp: str = "auto", channels_last: bool = True,
-          sync_bn: bool = False, _resume_state: dict | None = None) -> TrainResult:
+          sync_bn: bool = False, teacher=None, distill_weight: float = 1.0,
+          _resume_state: dict | None = None) -> TrainResult:
     """Train ``model`` (a torch module in the models contract) on ``data`` (data.yaml or DataConfig).
 
     ``imgsz`` (W, H) is the full-frame network input (validation runs there); ``crop`` (W, H)
@@ -489,6 +511,9 @@ def train(model, data, *, imgsz: tuple[int, int], epochs: int, out, batch: int =
     training (default: all cores, divided among the processes of this machine; restored
     afterwards). ``device``: ``auto|cpu|cuda|cuda:N``; ``amp``: ``auto|off|fp16|bf16``
     (:func:`models.distributed.resolve_amp`); ``channels_last``: convolutions in NHWC memory.
+    ``teacher``: a model of the same classes, strides and anchors (the unpruned original of a
+    pruned or activation-swapped student) whose raw head outputs the student also learns
+    (:mod:`models.distill`), weighted ``distill_weight`` against the label loss.
 
     Started by torchrun (``RANK``/``WORLD_SIZE`` set) or inside an initialized process group,
     it trains data-parallel: ``batch`` images per process and step, rank 0 writes the run
@@ -514,7 +539,8 @@ def train(model, data, *, imgsz: tuple[int, int], epochs: int, out, batch: int =
                       lr0=lr0, schedule=schedule, hyp=hyp, workers=workers, seed=seed, patience=patience,
                       val_images=val_images, val_every=val_every, final_eval=final_eval, progress=progress,
                       provenance=provenance, _resume_state=_resume_state, dev=dev, amp=amp_mode,
-                      channels_last=channels_last, sync_bn=sync_bn, world=world)
+                      channels_last=channels_last, sync_bn=sync_bn, world=world, teacher=teacher,
+                      distill_weight=distill_weight)
     finally:
         torch.set_num_threads(before)
         dd.revert_sync_batchnorm(model)
@@ -567,6 +593,10 @@ def add_arguments(p) -> None:
                    help="data-parallel processes on this machine, started through torchrun (CPU: at most the "
                         "cores, CUDA: at most the GPUs)")
     p.add_argument("--sync-bn", action="store_true", help="synchronize BatchNorm statistics across processes (CUDA)")
+    p.add_argument("--teacher", metavar="PT", default=None,
+                   help="distil from this model (same classes, strides, anchors): its raw head outputs are learned too")
+    p.add_argument("--distill-weight", type=float, default=1.0, metavar="W",
+                   help="weight of the distillation loss against the label loss (default 1.0)")
 
 
 
@@ -614,9 +644,19 @@ def _prepare(args):
             model = _swap_activation(model, args.act, args.weights)
         prov = {"cfg": model.cfg.get("name") if isinstance(model.cfg, dict) else None,
                 "parent": {"path": str(args.weights), "sha256": file_sha256(args.weights)}}
+    teacher = None
+    if args.teacher:
+        if not args.distill_weight >= 0:
+            raise UserError(f"--distill-weight {args.distill_weight}: must be >= 0")
+        teacher = models.load_model(args.teacher)
+        from models.distill import check_teacher
+
+        check_teacher(teacher, model)
+        prov["teacher"] = {"path": str(args.teacher), "sha256": file_sha256(args.teacher)}
     kw = dict(imgsz=tuple(args.imgsz), epochs=args.epochs, out=out, batch=args.batch,
               crop=tuple(args.crop) if args.crop else None, optimizer=args.optimizer, lr0=args.lr0,
-              schedule=args.schedule, hyp=hyp, seed=args.seed, provenance=prov, **_runtime(args))
+              schedule=args.schedule, hyp=hyp, seed=args.seed, provenance=prov, teacher=teacher,
+              distill_weight=args.distill_weight, **_runtime(args))
     return model, data, kw
 
 
@@ -713,7 +753,16 @@ def resume(out, epochs: int | None = None, **kw) -> TrainResult:
     out = Path(out)
     ck, st, epochs = _resume_point(out, epochs)
     a = st["args"]
-    prov = {k: a[k] for k in ("parent", "cfg") if k in a}
+    prov = {k: a[k] for k in ("parent", "cfg", "teacher") if k in a}
+    teacher = None
+    if a.get("teacher"):  # a distilled run resumes with its teacher, checked against what it was
+        import models
+
+        tp = a["teacher"]["path"]
+        if not Path(tp).is_file() or file_sha256(tp) != a["teacher"]["sha256"]:
+            raise UserError(f"{out}: its teacher {tp} is missing or changed since the run started; restore it to resume")
+        teacher = models.load_model(tp)
+    kw.setdefault("distill_weight", float((a.get("distill") or {}).get("weight", 1.0)))
     data = load_data_config(a["data"]["yaml"])
     if data.sha256 != a["data"]["sha256"]:
         log.warning("%s changed since the run started (sha256 differs); resuming with the new file", data.yaml_path)
@@ -723,7 +772,7 @@ def resume(out, epochs: int | None = None, **kw) -> TrainResult:
                     "images (not the same as an uninterrupted run)", out, was, now, was * a["batch"], now * a["batch"])
     return train(ck.model, data, imgsz=tuple(a["imgsz"]), epochs=epochs, out=out, batch=a["batch"],
                  crop=a["crop"], optimizer=a["optimizer"], lr0=a["lr0"], schedule=a["schedule"], hyp=Hyp(**a["hyp"]),
-                 seed=a["seed"], provenance=prov, _resume_state=st, **kw)
+                 seed=a["seed"], provenance=prov, teacher=teacher, _resume_state=st, **kw)
 
 
 def _swap_activation(model, act: str, where):
