@@ -52,23 +52,22 @@ def ladder_block(bundle_dir: str | Path = DEMO_BUNDLE, relative_to: str | Path =
 
     b = load_bundle(bundle_dir, verify=False)
     info = b.info
-    lat = {s.get("file"): s.get("latency_ms") for s in info.stages if s.get("file")}
     rel = Path(os.path.relpath(Path(bundle_dir).resolve(), Path(relative_to).resolve())).as_posix()
     splits = sorted({g.accuracy.split for g in info.graphs.values() if g.accuracy})
     n_img = sorted({g.accuracy.images for g in info.graphs.values() if g.accuracy})
     L = [f"Generated from [{rel}/bundle.json]({rel}/bundle.json) (`edge-bench readme`). mAP50 on the "
          f"{'/'.join(splits) or '-'} split ({'/'.join(map(str, n_img)) or '-'} frames) through each graph at its own input "
-         f"size; CPU ms: onnxruntime, {info.provenance.get('threads', 2) if isinstance(info.provenance, dict) else 2} threads, "
-         "batch 1, median at build time on the build machine (report.md). \"Q/DQ reference\": the build machine could not run "
-         "that form exactly, so its mAP is that of the graph's Q/DQ arithmetic, what a CPU it is right for computes.", ""]
-    L.append("| rung | graph | form | right for | val mAP50 | mAP50-95 | CPU ms at build |")
-    L.append("|---|---|---|---|---:|---:|---:|")
+         "size. \"Q/DQ reference\": the build machine could not run that form exactly (U8S8 without VNNI), so its mAP is "
+         "that of the graph's Q/DQ arithmetic, what a CPU it is right for computes. Latencies: the benchmark block below "
+         "(the build's own timings, in report.md, ran beside other work).", ""]
+    L.append("| rung | graph | form | right for | val mAP50 | mAP50-95 |")
+    L.append("|---|---|---|---|---:|---:|")
     for size in b.rungs():
         for key, g in b.graphs_at(size).items():
             acc = g.accuracy
             m = _f(acc.map50 if acc else None) + (" (Q/DQ reference)" if acc and acc.evaluated_as == "qdq-reference" else "")
             L.append(f"| {size[0]}x{size[1]} | `{key}` | {g.form or g.precision} | {', '.join(g.isa) or 'any CPU'} | {m} | "
-                     f"{_f(acc.map50_95 if acc else None)} | {_f(lat.get(g.file), '.1f')} |")
+                     f"{_f(acc.map50_95 if acc else None)} |")
     return "\n".join(L) + "\n"
 
 

@@ -575,7 +575,8 @@ def stage_rows(measured: list[tuple[BuiltGraph, int, dict]], peaks: dict, host_m
 
 def detector_picks(rows: list[dict], isa=None, baseline: str = BASELINE, fp32_fallback: str | None = "relu") -> list[dict]:
     """Per model, size, threads and batch: the row the Detector's cpu target would choose, as it
-    chooses (edge.detector: the fastest of its candidates by median), and marks it ``pick``.
+    chooses (edge.detector: the fastest of its candidates by median; within 5 % of it, the FP32
+    graph), and marks it ``pick``.
 
     Candidates are the rows :func:`stage_rows` flagged ``candidate`` (the FP32 image-input graph
     and the INT8 image-input forms exact and right on ``isa``); where no FP32 candidate was timed,
@@ -602,7 +603,13 @@ def detector_picks(rows: list[dict], isa=None, baseline: str = BASELINE, fp32_fa
                 cands = [fp32] + cands
         if not cands:
             continue
-        chosen = min(cands, key=lambda r: r["p50_ms"])  # ties: the first (FP32 first, then stage order)
+        # as edge.detector chooses: the fastest, but within Detector.SPEED_TIE of it the FP32 graph
+        # (the more accurate one; random-weight stages have no mAP to compare)
+        from edge.detector import Detector
+
+        fastest = min(r["p50_ms"] for r in cands)
+        tied = [r for r in cands if r["p50_ms"] <= Detector.SPEED_TIE * fastest]
+        chosen = next((r for r in tied if r["precision"] == "fp32"), min(tied, key=lambda r: r["p50_ms"]))
         chosen["pick"] = True
         base = next((r for r in rs if r["stage"] == baseline), None)
         int8_exact = [r for r in cands if r["precision"] != "fp32"]
