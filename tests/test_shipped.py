@@ -18,6 +18,9 @@ WEIGHTS = ROOT / "models" / "weights" / "demo-yolov5n.pt"
 BUNDLE = ROOT / "edge" / "bundles" / "demo"
 FRAME = ROOT / "tests" / "fixtures" / "demo_frame.jpg"  # a held-out synthetic val frame (1280x800)
 LABELS = ROOT / "tests" / "fixtures" / "demo_frame.txt"  # its YOLO labels
+# six frames of the demo data set's test split (edge-models synth --seed 1; never trained or
+# calibrated on, thresholds not fitted on them), the ones with the most labelled artifacts
+HELDOUT = sorted((ROOT / "tests" / "fixtures" / "heldout").glob("test_*.jpg"))
 
 
 def _gt_boxes(w, h):
@@ -71,6 +74,67 @@ def test_demo_bundle_tensorrt_graph_passes_lint():
     assert lint_model(g, trt_version="8.5") == []
 
 
+def test_demo_bundle_is_a_ladder_of_labelled_graphs():
+    """The ladder a slower CPU falls back on: three input sizes, each with its fp32 graph and the
+    cpu forms for CPUs with and without VNNI, every graph's val accuracy recorded at export."""
+    from edge.bundle import load_bundle
+
+    b = load_bundle(BUNDLE)
+    rungs = b.rungs()
+    assert rungs == [(1280, 768), (960, 576), (640, 384)]
+    for size in rungs:
+        forms = {g.form: g for g in b.graphs_at(size).values() if g.target in ("cpu", "reference")}
+        assert {"fp32", "u8s8", "u8s8_rr"} <= set(forms), size
+        assert "avx2" in forms["u8s8_rr"].isa and "avx2" not in forms["u8s8"].isa
+        for g in b.graphs_at(size).values():
+            assert g.accuracy is not None and g.accuracy.split == "val" and set(g.thresholds) == set(b.names)
+    # the smallest rung needs about a quarter of the main rung's compute: the one a CPU 3-4x slower
+    # than the build machine can run 5 cameras x 5 Hz on
+    assert rungs[-1][0] * rungs[-1][1] * 4 <= rungs[0][0] * rungs[0][1]
+    assert b.info.files["weights"].file == "weights.bin"
+
+
+def test_demo_bundle_int8_graphs_detect_what_fp32_detects():
+    """Every INT8 cpu graph against its rung's fp32 graph on seven held-out frames with artifacts
+    (~35 objects; one frame's handful of detections is too few for a 0.9 recall gate: one of two
+    overlapping boxes decides it), with edge-export verify's gates. A form that is not exact on
+    this CPU (U8S8 without VNNI) is run as its Q/DQ reference: what a CPU it is right for computes."""
+    from edge.bundle import load_bundle
+    from edge.isa import exact_forms, host_isa
+    from edge.letterbox import letterbox
+    from export.onnx_export import ort_session
+    from export.verify import MAX_SCORE_DIFF, compare_detections, detections_of
+
+    b = load_bundle(BUNDLE)
+    imgs = [cv2.imread(str(p)) for p in [FRAME, *HELDOUT]]
+    assert all(im is not None for im in imgs) and len(imgs) == 7
+    exact = set(exact_forms(host_isa()))
+    checked = 0
+    for size in b.rungs():
+        graphs = b.graphs_at(size)
+        ref_key = next(k for k, g in graphs.items() if g.target == "reference")
+        lbs = [letterbox(im, *size) for im in imgs]
+        thr = np.array([graphs[ref_key].thresholds.get(n, 0.25) for n in b.names], np.float32)
+        low = np.clip(thr - MAX_SCORE_DIFF, 0, 1)
+
+        def dets(key):
+            g = graphs[key]
+            opt = "all" if g.precision == "fp32" or g.form in exact else "disable"
+            sess = ort_session(b.path(g), threads=1, optimization=opt)
+            ys = [sess.run(None, {"images": lb[None]})[0][0] for lb, _ in lbs]
+            return detections_of(ys, low, [geom for _, geom in lbs], b.info.nms.iou, b.info.nms.max_det)
+
+        ref = dets(ref_key)
+        for key, g in graphs.items():
+            if g.target != "cpu":
+                continue
+            c = compare_detections(ref, dets(key), thr)
+            assert c.ref >= 12, (size, c)  # enough confident detections for the gates to mean something
+            assert c.failures() == [], (key, c)
+            checked += 1
+    assert checked == 6
+
+
 def test_demo_bundle_detects_the_labelled_artifacts_in_int8_as_in_fp32():
     from edge.detector import Detector
 
@@ -78,7 +142,7 @@ def test_demo_bundle_detects_the_labelled_artifacts_in_int8_as_in_fp32():
     assert img is not None and img.shape == (800, 1280, 3)
     gt = _gt_boxes(1280, 800)
     found = {}
-    for target in ("reference", "cpu"):
+    for target in ("reference", "cpu"):  # cpu: the graph the detector picks for this CPU
         det = Detector(BUNDLE, target=target, threads=1)
         d = det.detect(img)[0]
         det.close()

@@ -1,0 +1,50 @@
+"""The README's generated blocks are what the committed files give (nobody typed them), and the
+block machinery refuses a README without its markers."""
+
+from pathlib import Path
+
+import pytest
+
+from bench.blocks import demo_block, ladder_block, markers, readme_blocks, replace_named_block
+from calib.errors import UserError
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _block(text: str, name: str) -> str:
+    b, e = markers(name)
+    return text[text.index(b) + len(b):text.index(e)].strip("\n")
+
+
+def test_the_committed_readme_blocks_are_generated():
+    text = (ROOT / "README.md").read_text()
+    for name, block in readme_blocks(ROOT / "README.md").items():
+        assert _block(text, name) == block.strip("\n"), f"README's {name} block is stale: run `edge-bench readme`"
+
+
+def test_ladder_block_lists_every_graph_of_the_demo_bundle():
+    from edge.bundle import load_bundle
+
+    b = load_bundle(ROOT / "edge" / "bundles" / "demo", verify=False)
+    text = ladder_block(ROOT / "edge" / "bundles" / "demo")
+    for key in b.info.graphs:
+        assert f"`{key}`" in text
+
+
+def test_demo_block_rows(tmp_path):
+    s = {"mode": "strict", "deadline_misses": 0, "guarantee_held": True,
+         "host": {"cpu": "X", "isa": ["avx2", "x86_64"], "int8_kernel": "int16-pairs"},
+         "ladder": {"chosen": "640x384", "graph": "cpu_u8s8_rr_640x384", "map50": 0.41, "map50_cost_points": 13.2,
+                    "rungs": [{"size": "640x384", "graph": "g", "busy_ms": 100.0, "budget_ms": 176.5, "feasible": True}]},
+         "cameras": {"a": {"achieved_hz": 5.1, "max_gap_ms": 203.0}, "b": {"achieved_hz": 5.09, "max_gap_ms": 210.4}},
+         "detector": {"selection": {"chosen": "g", "reason": "r"}}}
+    text = demo_block([{"_machine_id": "m1", "created_utc": "2026-12-17T00:00:00", "command": "python -m edge.demo", "summary": s}])
+    assert "| `m1` | X: avx2 x86_64 (int16-pairs) | 2026-12-17 | strict | 640x384 (`cpu_u8s8_rr_640x384`, 0.4100) | 13.20 points | 5.09-5.10 | 210 ms | 0 | true |" in text
+    assert "No demo result" in demo_block([])
+
+
+def test_blocks_need_their_markers():
+    assert replace_named_block("a\n<!-- x:begin -->\nold\n<!-- x:end -->\nb", "x", "new") == "a\n<!-- x:begin -->\nnew\n<!-- x:end -->\nb"
+    for bad in ("no markers", "<!-- x:end -->\n<!-- x:begin -->", "<!-- x:begin --><!-- x:end --><!-- x:begin -->"):
+        with pytest.raises(UserError):
+            replace_named_block(bad, "x", "new")
