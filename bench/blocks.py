@@ -4,7 +4,9 @@
   each graph is, which CPUs it is right for, its val mAP50 and its CPU latency at build time);
 * ``demo``: one row per machine that ran the daemon demo, from ``bench/results/*/demo.json``
   (written by ``edge-bench demo``): the rung the plan chose and what it cost in mAP50, the rate
-  and largest gap per camera, the guarantee.
+  and largest gap per camera, the guarantee;
+* ``jitter`` (docs/daemon.md): per machine, ``bench/results/*/jitter.json`` (``edge-bench jitter``):
+  the f3 solver and scheduling headroom variants, their run-time distribution and largest gaps.
 
 Each block sits between ``<!-- NAME:begin -->`` and ``<!-- NAME:end -->`` in the README;
 ``edge-bench readme`` rewrites them (tests/bench check that the committed README is what the
@@ -119,6 +121,36 @@ def demo_block(results: list[dict]) -> str:
     return "\n".join(L) + "\n"
 
 
+def load_jitter_results(results_dir: str | Path = RESULTS) -> list[dict]:
+    out = []
+    for p in sorted(Path(results_dir).glob("*/jitter.json")):
+        try:
+            d = json.loads(p.read_text())
+        except (OSError, json.JSONDecodeError) as exc:
+            raise UserError(f"{p}: not readable JSON ({exc}); rerun edge-bench jitter on that machine") from None
+        if d.get("schema") != "earlap-jitter":
+            raise UserError(f"{p}: not an edge-bench jitter result (schema {d.get('schema')!r})")
+        d["_machine_id"] = p.parent.name
+        out.append(d)
+    return out
+
+
+def jitter_block(results: list[dict]) -> str:
+    """Per machine: each jitter variant's runs, in the order they ran (interleaved repeats)."""
+    from bench.jitter import table
+
+    if not results:
+        return "No `edge-bench jitter` result committed yet.\n"
+    L = ["Generated from `bench/results/<machine>/jitter.json` (`edge-bench jitter`, then `edge-bench readme`). "
+         "Each row is one run of the demo daemon (strict, 5 Hz x 5 cameras); the variants ran interleaved. "
+         "Bar: no gap above 220 ms."]
+    for d in results:
+        cpu = (d.get("machine") or {}).get("cpu") or {}
+        name = cpu.get("model") or cpu.get("brand") or "?"
+        L += ["", f"`{d['_machine_id']}` ({name}), {d['created_utc'][:10]}, `{d['command']}`:", "", table(d["rows"])]
+    return "\n".join(L) + "\n"
+
+
 def update_blocks(readme: str | Path, blocks: dict[str, str]) -> bool:
     """Rewrite the named blocks of ``readme`` that it has markers for, atomically; True if it changed."""
     from calib.atomic import atomic_write_text
@@ -139,3 +171,7 @@ def readme_blocks(readme: str | Path = ROOT / "README.md") -> dict[str, str]:
     """Every generated block of the project README, from the committed files."""
     rel = Path(readme).resolve().parent
     return {"ladder": ladder_block(DEMO_BUNDLE, rel), "demo": demo_block(load_demo_results())}
+
+
+DOCS_BLOCKS = {"docs/daemon.md": lambda: {"jitter": jitter_block(load_jitter_results())}}
+"""The generated blocks of the docs, by file (relative to the repository)."""

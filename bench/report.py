@@ -619,4 +619,10 @@ def run(args) -> int:
         raise UserError(f"--readme {readme}: no such file")
     changed = update_blocks(readme, readme_blocks(readme))
     print(f"{'updated' if changed else 'checked'} the ladder and demo blocks of {readme}")
+    if not args.readme:  # the project's own docs too (a --readme elsewhere is another tree's)
+        from bench.blocks import DOCS_BLOCKS, ROOT
+
+        for rel, blocks in DOCS_BLOCKS.items():
+            changed = update_blocks(ROOT / rel, blocks())
+            print(f"{'updated' if changed else 'checked'} the generated blocks of {rel}")
     return 0

@@ -22,6 +22,27 @@ def test_the_committed_readme_blocks_are_generated():
         assert _block(text, name) == block.strip("\n"), f"README's {name} block is stale: run `edge-bench readme`"
 
 
+def test_the_committed_docs_blocks_are_generated():
+    from bench.blocks import DOCS_BLOCKS
+
+    for rel, blocks in DOCS_BLOCKS.items():
+        text = (ROOT / rel).read_text()
+        for name, block in blocks().items():
+            assert _block(text, name) == block.strip("\n"), f"{rel}'s {name} block is stale: run `edge-bench readme`"
+
+
+def test_jitter_block_names_each_machine_and_its_command():
+    from bench.blocks import jitter_block
+
+    row = {"solver": "process", "headroom": 0.06, "graph": "g", "run_ms": {"median": 20.0, "p95": 25.0, "p99": 30.0, "max": 31.0},
+           "f3_update_ms": {"p99": 5.0, "max": 6.0}, "largest_gap_ms": 201.25, "min_rate_hz": 5.3, "deadline_misses": 0}
+    text = jitter_block([{"_machine_id": "m1", "created_utc": "2026-12-17T06:00:00+00:00", "command": "edge-bench jitter",
+                          "machine": {"cpu": {"model": "CPU X"}}, "rows": [row]}])
+    assert "`m1` (CPU X), 2026-12-17, `edge-bench jitter`" in text
+    assert "| process | 0.06 | g | 20.0 / 25.0 / 30.0 / 31.0 | 5.0 / 6.0 | 201.2 | 5.30 | 0 |" in text
+    assert "No `edge-bench jitter`" in jitter_block([])
+
+
 def test_ladder_block_lists_every_graph_of_the_demo_bundle():
     from edge.bundle import load_bundle
 
