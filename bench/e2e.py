@@ -111,9 +111,9 @@ def _daemon_class():
     class RecordingDaemon(Daemon):
         """The daemon, plus each detection's completion time per camera (for the plots)."""
 
-        def _on_result(self, cam, *args, **kwargs):
+        def on_result(self, cam, *args, **kwargs):
             self.bench_events.append((cam, time.monotonic()))
-            return super()._on_result(cam, *args, **kwargs)
+            return super().on_result(cam, *args, **kwargs)
 
     return RecordingDaemon
 
@@ -257,11 +257,9 @@ def measure_plan_latency(bundle_b1: Path, bundle_bn: Path | None, n_cameras: int
 
 def conversion_ms(frame_size=(1280, 800)) -> float:
     """The per-inference NV12 -> BGR conversion the daemon adds to the overhead (its own measurement)."""
-    from types import SimpleNamespace
+    from edge.rateplan import nv12_conversion_ms
 
-    from edge.daemon import Daemon
-
-    return Daemon._nv12_conversion_ms(SimpleNamespace(width=frame_size[0], height=frame_size[1]))
+    return nv12_conversion_ms(*frame_size)
 
 
 def feasibility_rows(measured: list[dict], n_cameras: int = 5, rate_cfg=None, extra_overhead_ms: float = 0.0) -> list[dict]:

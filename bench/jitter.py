@@ -89,7 +89,7 @@ def run_once(solver: str, headroom: float, duration_s: float, out_dir: Path) -> 
     try:
         d.open()
         d.plan(echo=lambda line: None)
-        detect = d._detect  # the scheduler is built in run() and calls this instance's _detect
+        detect = d.detect  # the scheduler is built in run() and calls this instance's detect
 
         def timed_detect(cams, frames):
             t0 = time.perf_counter()
@@ -98,7 +98,7 @@ def run_once(solver: str, headroom: float, duration_s: float, out_dir: Path) -> 
             finally:
                 runs.append(1e3 * (time.perf_counter() - t0))
 
-        d._detect = timed_detect
+        d.detect = timed_detect
         s = d.run()
     finally:
         rec.Reconciler.update = orig

@@ -33,7 +33,7 @@ def main(argv=None) -> int:
         import logging
 
         from edge.commands import run as run_cmd
-        from edge.daemon import InfeasiblePlan
+        from edge.rateplan import InfeasiblePlan
 
         ns = argparse.Namespace(config=args.config, duration=args.duration, out=args.out, mode=args.mode,
                                 log_format=None, status=args.status, metrics_port=None, no_metrics=False)

@@ -80,13 +80,18 @@ class CpuMeter:
 
     def __init__(self):
         self._lock = threading.Lock()
-        self._threads: dict[int, str] = {}  # native tid -> component
-        self._finished: dict[str, float] = {}  # CPU of threads that ended
-        self._gone: set[int] = set()  # tids of finished threads (the OS thread may linger after join)
-        self._spans: dict[str, float] = {}
-        self._t0_wall = time.monotonic()
-        self._t0_proc = process_cpu_s()
-        self._t0_threads = _thread_cpu_table()
+        self.reset()
+
+    def reset(self) -> None:
+        """Start the accounting again, now (a run starts: what opening and planning cost is not in it)."""
+        with self._lock:
+            self._threads: dict[int, str] = {}  # native tid -> component
+            self._finished: dict[str, float] = {}  # CPU of threads that ended
+            self._gone: set[int] = set()  # tids of finished threads (the OS thread may linger after join)
+            self._spans: dict[str, float] = {}
+            self._t0_wall = time.monotonic()
+            self._t0_proc = process_cpu_s()
+            self._t0_threads = _thread_cpu_table()
 
     def register(self, component: str) -> None:
         """Attribute the calling thread's CPU to ``component``."""
@@ -220,11 +225,14 @@ class MetricsServer:
         return self
 
     def stop(self) -> None:
+        """Stop serving and release the socket (idempotent; also for a server never started)."""
         if self._thread is not None:
             self.httpd.shutdown()
             self._thread.join(timeout=5)
             self._thread = None
         self.httpd.server_close()
+
+    close = stop
 
     def render_metrics(self) -> bytes:
         from prometheus_client import generate_latest

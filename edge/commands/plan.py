@@ -43,7 +43,7 @@ def run(args) -> int:
     from edge.commands.run import load
     from edge.config import resolve_path
     from edge.bundle import load_bundle
-    from edge.daemon import Daemon, InfeasiblePlan, rung_order
+    from edge.rateplan import InfeasiblePlan, choose_rung, make_detector, nv12_conversion_ms, rung_order, sample_frames
 
     cfg, cdir, cpath = load(args)
     rig = load_rig(resolve_path(cfg.rig, cdir))
@@ -60,22 +60,32 @@ def run(args) -> int:
     bundle = resolve_path(cfg.bundle, cdir)
     if not bundle.exists():
         raise UserError(f"bundle {bundle} does not exist; build one with edge-export build, or fix bundle in the config")
-    dm = Daemon(cfg, cdir, cdir, mode=args.mode)
-    dm.rig, dm.cameras, dm.runners = rig, names, []
-    dm.bundle = load_bundle(bundle, verify=True)
-    dm.rungs = rung_order(dm.bundle, cfg.detector.graph)
-    dm._adopt(dm.make_detector(dm.rungs[0][0]))
-    formats = {getattr(s, "format", "bgr") for s in cfg.sources}
-    dm._conversion_ms = (lambda: Daemon._nv12_conversion_ms(rig.cameras[names[0]].model)) if "nv12" in formats else (lambda: 0.0)
-    lines: list[str] = []
+    b = load_bundle(bundle, verify=True)
+    rungs = rung_order(b, cfg.detector.graph)
+    rc = cfg.rate
+    formats = {getattr(s, "format", "bgr") for s in cfg.sources}  # the source configs that have a pixel format
+    m = rig.cameras[names[0]].model
+    conv_ms = nv12_conversion_ms(m.width, m.height) if "nv12" in formats else 0.0
+    rate_cfg = rc.model_copy(update={"overhead_ms": rc.overhead_ms + conv_ms})
+    mode = args.mode or cfg.mode
+    lines: list[str] = [f"rate plan: conversion {conv_ms:.2f} ms + allowance {rc.overhead_ms:.2f} ms per inference; "
+                        f"{len(rungs)} rung(s) in {b.root}"]
+    first = make_detector(cfg, b.root, rungs[0][0])
+    choice = None
     try:
-        analysis = dm.plan(echo=lines.append)
-    except InfeasiblePlan:
-        analysis = dm.analysis
+        try:
+            choice = choose_rung(rungs, first, lambda size: make_detector(cfg, b.root, size), sample_frames(rig, names, len(names)),
+                                 rate_cfg, mode, pinned=cfg.detector.graph is not None, echo=lines.append)
+        except InfeasiblePlan as exc:
+            choice = exc.choice
+        analysis, detector = choice.analysis, choice.detector
+        described = detector.describe()
     finally:
-        dm.detector.close()
+        first.close()
+        if choice is not None and choice.detector is not first:
+            choice.detector.close()
     if args.json:
-        print(json.dumps({**analysis.to_dict(), "ladder": dm.ladder, "detector": dm.detector.describe()}, indent=1))
+        print(json.dumps({**analysis.to_dict(), "ladder": choice.ladder, "detector": described}, indent=1))
     else:
         print("\n".join(lines))
     return 0 if analysis.feasible else 1

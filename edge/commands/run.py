@@ -56,7 +56,8 @@ def load(args):
 
 
 def run(args) -> int:
-    from edge.daemon import Daemon, format_summary
+    from edge.daemon import Daemon
+    from edge.runreport import format_summary
 
     cfg, cdir, cpath = load(args)
     out = Path(args.out).expanduser() if args.out else default_out()

@@ -323,6 +323,4 @@ class BagSource(SourceLoader):
         if odom:
             mtype, n = need(odom, ODOM_TYPES, "odometry")
             streams.append(_BagStream(cfg, path, odom, "odometry", "odometry", mtype, pacer, n, n / dur if n else None))
-        runner = SourceRunner(streams, f"bag:{path.name}")
-        runner.pacer = pacer
-        return runner
+        return SourceRunner(streams, f"bag:{path.name}", pacer=pacer)

@@ -175,6 +175,7 @@ class StreamInfo:
     width: int | None = None
     height: int | None = None
     detail: str = ""  # where it comes from (device, file, topic)
+    pixel_format: str = "bgr"  # cameras: what their frames carry (bgr, nv12, gray, ...): the daemon's conversion cost
 
 
 class Stream(abc.ABC):
@@ -185,6 +186,7 @@ class Stream(abc.ABC):
     def __init__(self, info: StreamInfo):
         self.info = info
         self._stop = threading.Event()
+        self.stats: dict = {}  # the driver's own counters (frames read, failures, ...), in the run summary
 
     @abc.abstractmethod
     def read(self) -> Iterator[CameraFrame | Scan | Pose]:
@@ -220,11 +222,18 @@ class SourceRunner:
 
     name: str = "source"
 
-    def __init__(self, streams: list[Stream], name: str | None = None, ground_truth: GroundTruth | None = None):
+    def __init__(self, streams: list[Stream], name: str | None = None, ground_truth: GroundTruth | None = None,
+                 pacer: "Pacer | None" = None):
         self.streams = list(streams)
         if name:
             self.name = name
         self.ground_truth = ground_truth
+        self.pacer = pacer  # shared by the streams of a replay: started when the run starts
+
+    def start(self) -> None:
+        """The run starts now: a replay's clock is anchored here (not at the first frame read)."""
+        if self.pacer is not None:
+            self.pacer.start()
 
     def describe(self) -> dict:
         return {"source": self.name, "streams": [s.info.__dict__ for s in self.streams]}

@@ -626,7 +626,8 @@ class _CameraStream(Stream):
     def __init__(self, runner: "SyntheticRunner", name: str, index: int):
         m = runner.rig.cameras[name].model
         super().__init__(StreamInfo(name, "camera", runner.cfg.camera_hz, m.width, m.height,
-                                    f"synthetic {runner.cfg.format} {m.width}x{m.height} @ {runner.cfg.camera_hz:g} Hz"))
+                                    f"synthetic {runner.cfg.format} {m.width}x{m.height} @ {runner.cfg.camera_hz:g} Hz",
+                                    pixel_format=runner.cfg.format))
         self.r = runner
         self.index = index
         self.faults = _faults_for(runner.cfg.faults, name)
@@ -823,7 +824,7 @@ class SyntheticRunner(SourceRunner):
         self.world, self.oab, self.speed_mps = _route_objects(cfg)
         self.cycle_s = self.oab.cycle_s
         self.frames_per_cycle, self.K, self.S, self.phases = _timeline(cfg, self.cycle_s, len(cameras))
-        self.pacer = Pacer(cfg.speed, stamp0=0.0)
+        pacer = Pacer(cfg.speed, stamp0=0.0)  # the streams read it as self.r.pacer (set by SourceRunner)
         streams: list[Stream] = [_CameraStream(self, n, i) for i, n in enumerate(cameras)]
         if cfg.lidar and self.cache.ranges is not None:
             streams.append(_LidarStream(self))
@@ -832,7 +833,7 @@ class SyntheticRunner(SourceRunner):
         for n in cameras:
             seen[n] = sorted({lab["artifact_id"] for labs in self.cache.labels[n] for lab in labs})
         gt = GroundTruth(self.cache.gt["artifacts"], seen, labels=self.labels_of)
-        super().__init__(streams, "synthetic", gt)
+        super().__init__(streams, "synthetic", gt, pacer=pacer)
 
     def labels_of(self, camera: str, meta: dict) -> list[dict]:
         """Ground-truth labels (boxes in the frame's continuous pixels) of a delivered frame."""

@@ -26,7 +26,10 @@ import yaml
 
 from calib.errors import UserError
 from edge.config import load_config
-from edge.daemon import Daemon, JsonFormatter, ScanBuffer, format_summary
+from edge.daemon import Daemon
+from edge.intake import ScanBuffer
+from edge.logutil import JsonFormatter
+from edge.runreport import format_summary
 from edge.sources.base import Scan
 
 sys.path.insert(0, str(Path(__file__).parent))

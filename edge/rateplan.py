@@ -1,0 +1,179 @@
+"""The start-up decision: which rung of the bundle's ladder to run, and with which rate plan.
+
+:func:`choose_rung` measures the detector of each rung, most accurate first
+(:func:`rung_order`), on frames of the cameras' size (:func:`sample_frames`), analyses the round
+robin and batch plans (``edge.scheduler.analyze``: p95 of 30 runs against the period's budget,
+after a 5-run screen that drops a rung whose median is already far over it) and keeps the first
+rung whose plan is feasible; strict mode refuses (:class:`InfeasiblePlan`) when none is, best
+effort takes the one with the least deficit. The choice and what it costs in val mAP50 against
+the top rung are printed and returned for the run summary (docs/daemon.md, "Choosing a rung").
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from calib.errors import UserError
+from edge.scheduler import PlanAnalysis, analyze, measure_latency
+
+__all__ = ["InfeasiblePlan", "RungChoice", "choose_rung", "make_detector", "measure_rung", "nv12_conversion_ms", "rung_order",
+           "sample_frames"]
+
+SCREEN_RUNS = 5
+
+
+class InfeasiblePlan(UserError):
+    """Strict mode refused to start: the measured rate plan does not fit (the message has the
+    options). ``choice``: the closest rung (:class:`RungChoice`; its detector is the caller's to close)."""
+
+    choice: "RungChoice | None" = None
+
+
+def make_detector(cfg, bundle_root, size):
+    """The detector of one rung of the bundle, with the daemon config's ``detector`` settings."""
+    from edge.detector import Detector
+
+    d = cfg.detector
+    return Detector(bundle_root, target=d.target, providers=d.providers, threads=d.threads, spinning=False,
+                    allow_fallback=d.allow_fallback, backend=d.backend, thresholds=cfg.thresholds or None,
+                    iou=d.iou, max_det=d.max_det, graph=d.graph, size=size, verify=False)
+
+
+def rung_order(bundle, pinned: str | None = None) -> list[tuple[tuple[int, int], float | None]]:
+    """The rungs to try, most accurate first: ``[(size, val mAP50 of its fp32 graph or None)]``.
+    A pinned graph leaves only its own rung."""
+    if pinned is not None:
+        if pinned not in bundle.info.graphs:
+            raise UserError(f"bundle {bundle.root}: no graph {pinned!r} (it has: {', '.join(bundle.info.graphs)}); "
+                            "fix detector.graph in the config")
+        g = bundle.info.graphs[pinned]
+        return [(bundle.size(g), None if g.accuracy is None else g.accuracy.map50)]
+    out = []
+    for size in bundle.rungs():  # largest first
+        ref = next((g for g in bundle.graphs_at(size).values() if g.target == "reference" and g.accuracy), None)
+        out.append((size, None if ref is None else ref.accuracy.map50))
+    if all(m is not None for _, m in out):
+        out.sort(key=lambda r: -r[1])
+    return out
+
+
+def sample_frames(rig, cameras: list[str], n: int) -> list:
+    """Smooth random BGR frames of the cameras' sizes (what the plan measurement runs on), half of
+    them read-only (both kinds of buffer the sources hand out)."""
+    import cv2
+
+    from edge.types import Frame
+
+    rng = np.random.default_rng(0)
+    out = []
+    for i in range(n):
+        m = rig.cameras[cameras[i % len(cameras)]].model
+        small = rng.integers(0, 256, (max(m.height // 16, 2), max(m.width // 16, 2), 3), dtype=np.uint8)
+        img = cv2.resize(small, (m.width, m.height))
+        img.flags.writeable = i % 2 == 0
+        out.append(Frame(cameras[i % len(cameras)], img))
+    return out
+
+
+def nv12_conversion_ms(width: int, height: int) -> float:
+    """Measured cost of one NV12 -> BGR conversion at a camera's size (median of 7)."""
+    import cv2
+
+    y = np.full((height, width), 100, np.uint8)
+    uv = np.full((height // 2, width // 2, 2), 128, np.uint8)
+    cv2.cvtColorTwoPlane(y, uv, cv2.COLOR_YUV2BGR_NV12)
+    samples = []
+    for _ in range(7):
+        t0 = time.perf_counter()
+        cv2.cvtColorTwoPlane(y, uv, cv2.COLOR_YUV2BGR_NV12)
+        samples.append(time.perf_counter() - t0)
+    return 1e3 * float(np.median(samples))
+
+
+def measure_rung(det, frames, n: int, rate_cfg, mode: str, screen_runs: int = SCREEN_RUNS) -> PlanAnalysis:
+    """The rung's plan analysis. A screen of a few runs first: a rung whose *median* latency
+    already needs 25 % more than the budget cannot fit, and is not measured further."""
+    sizes = sorted({1, n})
+    detect = lambda fs: det.detect(fs)  # noqa: E731
+    quick = analyze(measure_latency(detect, frames, sizes, warmup=rate_cfg.warmup_runs,
+                                    runs=min(screen_runs, rate_cfg.measure_runs)), n, rate_cfg, mode, (det.width, det.height))
+    need = min(o.busy_s - o.runs_per_period * (o.latency.bound - o.latency.median) for o in quick.options.values())
+    if rate_cfg.measure_runs <= screen_runs or need > 1.25 * quick.plan.budget_s:
+        return quick
+    return analyze(measure_latency(detect, frames, sizes, warmup=0, runs=rate_cfg.measure_runs), n, rate_cfg, mode,
+                   (det.width, det.height))
+
+
+@dataclass
+class RungChoice:
+    """What :func:`choose_rung` decided: the detector to run (the others are closed), its plan
+    analysis, and the ``ladder`` record of the run summary."""
+
+    detector: object
+    analysis: PlanAnalysis
+    ladder: dict
+
+
+def choose_rung(rungs, first_detector, make_detector: Callable, frames: list, rate_cfg, mode: str, *,
+                pinned: bool = False, echo=print) -> RungChoice:
+    """Measure rung by rung (``rungs`` from :func:`rung_order`; ``first_detector`` is the top
+    rung's, already open; ``make_detector(size)`` opens another) and keep the first feasible one
+    (module doc). The detectors of the other rungs tried are closed; the chosen one and
+    ``first_detector`` are the caller's. Raises :class:`InfeasiblePlan` in strict mode when none is."""
+    n = len(frames)  # one per camera
+    tried = []
+    chosen = None
+    try:
+        for i, (size, _) in enumerate(rungs):
+            det = first_detector if i == 0 else make_detector(size)
+            opt = measure_rung(det, frames, n, rate_cfg, mode)
+            tried.append((size, det, opt))
+            acc = det.graph.accuracy
+            echo(f"rung {size[0]}x{size[1]}: graph {det.graph_key} ({det.graph.form or det.graph.precision}"
+                 + (f", val mAP50 {acc.map50:.4f}" if acc else "") + f"); {det.selection.get('reason', '')}")
+            for line in opt.lines():
+                echo("  " + line)
+            if opt.feasible:
+                chosen = tried[-1]
+                break
+    except BaseException:
+        for _, d, _ in tried[1:]:
+            d.close()
+        raise
+    if chosen is None:  # best effort: the rung closest to fitting
+        chosen = max(tried, key=lambda t: t[2].plan.slack_s)
+    for _, d, _ in tried:
+        if d is not chosen[1] and d is not first_detector:
+            d.close()
+    size, det, analysis = chosen
+    top = rungs[0][1]
+    acc = det.graph.accuracy
+    cost = None if top is None or acc is None else 100.0 * (top - acc.map50)
+    ladder = {
+        "rungs": [{"size": f"{s[0]}x{s[1]}", "graph": d.graph_key, "form": d.graph.form or d.graph.precision,
+                   "map50": None if d.graph.accuracy is None else round(d.graph.accuracy.map50, 4),
+                   "feasible": o.feasible, "busy_ms": round(1e3 * o.plan.busy_s, 2), "budget_ms": round(1e3 * o.plan.budget_s, 2)}
+                  for s, d, o in tried],
+        "untried": [f"{s[0]}x{s[1]}" for s, _ in rungs[len(tried):]],
+        "chosen": f"{size[0]}x{size[1]}", "graph": det.graph_key, "map50": None if acc is None else round(acc.map50, 4),
+        "map50_cost_points": None if cost is None else round(cost, 2),
+        "pinned": pinned,
+    }
+    what = f"rung {size[0]}x{size[1]} ({det.graph_key}" + (f", val mAP50 {acc.map50:.4f}" if acc else "") + ")"
+    if cost is not None and len(rungs) > 1:
+        what += f", {cost:.2f} mAP50 points below the top rung" if cost > 0 else ", the top rung"
+    echo(("chosen: " if analysis.feasible else "no rung fits; closest: ") + what)
+    choice = RungChoice(det, analysis, ladder)
+    if not analysis.feasible and mode == "strict":
+        opts = "; ".join(analysis.advice)
+        exc = InfeasiblePlan(f"strict mode: the rate plan is infeasible on every rung of the bundle ({len(tried)} tried; "
+                             f"closest {size[0]}x{size[1]}, {analysis.chosen}: "
+                             f"{1e3 * analysis.plan.busy_s:.1f} ms per period > budget {1e3 * analysis.plan.budget_s:.1f} ms); "
+                             f"options: {opts}")
+        exc.choice = choice
+        raise exc
+    return choice
