@@ -65,6 +65,7 @@ def run_once(solver: str, headroom: float, duration_s: float, out_dir: Path) -> 
     import edge.reconciler as rec
     from edge.config import demo_config_path, load_config
     from edge.daemon import Daemon
+    from edge.rateplan import InfeasiblePlan
 
     cfg = load_config(demo_config_path())
     cfg = cfg.model_copy(update={
@@ -88,7 +89,13 @@ def run_once(solver: str, headroom: float, duration_s: float, out_dir: Path) -> 
     rec.Reconciler.update = timed
     try:
         d.open()
-        d.plan(echo=lambda line: None)
+        try:
+            d.plan(echo=lambda line: None)
+        except InfeasiblePlan:  # a variant the start-up measurement refused: a row that says so
+            a = d.analysis
+            d.close()
+            return {"solver": solver, "headroom": headroom, "infeasible": True, "graph": d.detector.graph_key,
+                    "busy_ms": round(1e3 * a.plan.busy_s, 2), "budget_ms": round(1e3 * a.plan.budget_s, 2)}
         detect = d.detect  # the scheduler is built in run() and calls this instance's detect
 
         def timed_detect(cams, frames):
@@ -118,6 +125,10 @@ def table(rows: list[dict]) -> str:
     lines = ["| solver | headroom | graph | run ms median / p95 / p99 / max | f3 update ms p99 / max | largest gap ms | "
              "min Hz | deadline misses |", "|---|---:|---|---|---|---:|---:|---:|"]
     for r in rows:
+        if r.get("infeasible"):
+            lines.append(f"| {r['solver']} | {r['headroom']:.2f} | {r['graph']} | refused at start: busy {r['busy_ms']} ms "
+                         f"per period > budget {r['budget_ms']} ms | - | - | - | - |")
+            continue
         m, f = r["run_ms"], r["f3_update_ms"]
         lines.append(f"| {r['solver']} | {r['headroom']:.2f} | {r['graph']} | {m['median']} / {m['p95']} / {m['p99']} / {m['max']} | "
                      f"{f['p99']} / {f['max']} | {r['largest_gap_ms']:.1f} | {r['min_rate_hz']:.2f} | {r['deadline_misses']} |")
@@ -143,6 +154,9 @@ def run(args) -> int:
                 r = run_once(solver, hr, args.duration, Path(td) / f"{k}-{i}")
                 r["repeat"] = k
                 rows.append(r)
+                if r.get("infeasible"):
+                    print(f"{solver}:{hr:g} repeat {k}: refused at start (busy {r['busy_ms']} > budget {r['budget_ms']} ms)", flush=True)
+                    continue
                 print(f"{solver}:{hr:g} repeat {k}: largest gap {r['largest_gap_ms']:.1f} ms, runs p99 {r['run_ms']['p99']} ms, "
                       f"f3 max {r['f3_update_ms']['max']} ms", flush=True)
     result = {"schema": "earlap-jitter", "version": 1, "created_utc": datetime.now(timezone.utc).isoformat(timespec="seconds"),

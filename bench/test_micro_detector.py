@@ -259,11 +259,10 @@ def _uint8_preamble(model, channels_bgr: bool):
 @pytest.fixture(scope="module")
 def yolov5n(tmp_path_factory):
     """Bundles of a random-weight YOLOv5n (ReLU) at 1280x768: fp32, int8 float-input, int8 uint8-input."""
-    models = pytest.importorskip("models")
-    if not hasattr(models, "build_model"):
-        pytest.skip("models.build_model is not available")
-    torch = pytest.importorskip("torch")
     import onnx
+    import torch
+
+    import models
     from onnxruntime.quantization import CalibrationDataReader, CalibrationMethod, QuantFormat, QuantType, quantize_static
 
     tmp = tmp_path_factory.mktemp("yolov5n")

@@ -18,6 +18,7 @@ on narrow models where one step of ``round_to`` channels is a large share of a l
 from __future__ import annotations
 
 import copy
+import functools
 import logging
 from dataclasses import dataclass
 
@@ -86,10 +87,23 @@ def channel_map(model) -> dict[str, list[int]]:
     return {n: [m.in_channels, m.out_channels] for n, m in model.named_modules() if isinstance(m, torch.nn.Conv2d)}
 
 
+@functools.cache
 def _pruner_class():
+    """torch-pruning's ``BasePruner`` with nearest rounding. It has no public option for the
+    rounding direction (``round_to`` rounds each layer's kept channels down), so this overrides
+    its ``_round_to(n_pruned, current_channels, round_to)``, which 1.4-1.6 call for every layer;
+    the dependency is pinned to those versions and tests/export/test_prune.py checks the hook is
+    still called. A torch-pruning without it is refused, never silently rounded down."""
+    import inspect
+
     import torch_pruning as tp
 
     base = tp.pruner.BasePruner
+    hook = getattr(base, "_round_to", None)
+    if hook is None or list(inspect.signature(hook).parameters) != ["self", "n_pruned", "current_channels", "round_to"]:
+        raise RuntimeError(f"torch-pruning {getattr(tp, '__version__', '?')} has no BasePruner._round_to(n_pruned, "
+                           "current_channels, round_to) to round channel counts to the nearest multiple; install "
+                           "torch-pruning>=1.4,<1.7 (pyproject pins it)")
 
     class NearestRoundPruner(base):
         """torch-pruning's BasePruner, rounding each layer to the nearest multiple (not down)."""
@@ -102,8 +116,6 @@ def _pruner_class():
             r = max(r, round_to) if current_channels >= round_to else current_channels
             return max(current_channels - r, 0)
 
-    if not hasattr(base, "_round_to"):  # pragma: no cover - older/newer torch-pruning
-        return base
     return NearestRoundPruner
 
 

@@ -39,7 +39,7 @@ def _iou(a, b):
 
 
 def test_demo_model_loads_strictly_with_the_catalogue_names():
-    torch = pytest.importorskip("torch")
+    import torch
     import models
     from edge.artifacts import NAMES
 
@@ -67,7 +67,7 @@ def test_demo_bundle_verifies_and_comes_from_the_demo_model():
 
 
 def test_demo_bundle_tensorrt_graph_passes_lint():
-    onnx = pytest.importorskip("onnx")
+    import onnx
     from export.lint import lint_model
 
     g = onnx.load(str(BUNDLE / "int8_tensorrt.onnx"))

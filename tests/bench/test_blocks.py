@@ -41,6 +41,9 @@ def test_jitter_block_names_each_machine_and_its_command():
     assert "`m1` (CPU X), 2026-12-17, `edge-bench jitter`" in text
     assert "| process | 0.06 | g | 20.0 / 25.0 / 30.0 / 31.0 | 5.0 / 6.0 | 201.2 | 5.30 | 0 |" in text
     assert "No `edge-bench jitter`" in jitter_block([])
+    refused = {"solver": "process", "headroom": 0.18, "graph": "g", "infeasible": True, "busy_ms": 187.5, "budget_ms": 152.5}
+    text = jitter_block([{"_machine_id": "m1", "created_utc": "2026-12-17", "command": "c", "machine": {}, "rows": [row, refused]}])
+    assert "| process | 0.18 | g | refused at start: busy 187.5 ms per period > budget 152.5 ms |" in text
 
 
 def test_ladder_block_lists_every_graph_of_the_demo_bundle():

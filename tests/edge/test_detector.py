@@ -675,18 +675,12 @@ def test_native_tensorrt_backend_imports_cleanly_and_fails_in_one_line(small_bun
 # --------------------------------------------------------------------------- end to end with a real tiny YOLOv5
 
 
-def _build_model():
-    models = pytest.importorskip("models")
-    if not hasattr(models, "build_model"):
-        pytest.skip("models.build_model is not built yet")
-    return models
-
-
 @pytest.mark.slow
 @pytest.mark.filterwarnings("ignore::DeprecationWarning")
 def test_end_to_end_real_tiny_yolov5(tmp_path):
-    models = _build_model()
-    torch = pytest.importorskip("torch")
+    import torch  # make test installs everything: a broken models or torch fails here, never skips
+
+    import models
     torch.manual_seed(0)
     m = models.build_model("yolov5n", nc=NC, act="relu")
     m.eval()

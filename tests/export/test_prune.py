@@ -109,6 +109,41 @@ def test_bn_importance_option(make_tiny_model):
     assert count_params(p) < count_params(m)
 
 
+def test_channel_counts_round_to_the_nearest_multiple_through_torch_prunings_hook(make_tiny_model, monkeypatch):
+    """export.prune overrides torch-pruning's BasePruner._round_to (it has no public option for the
+    rounding direction): the override must still be what torch-pruning calls."""
+    from export.prune import _pruner_class
+
+    cls = _pruner_class()
+    nearest = cls._round_to
+    # 64 channels, 27 to prune: 37 kept -> 40 (torch-pruning's own rounding keeps 32); 30: 34 -> 32
+    assert nearest(None, 27, 64, 8) == 24 and nearest(None, 30, 64, 8) == 32
+    assert nearest(None, 3, 6, 8) == 0  # fewer channels than one multiple: left as they are
+    calls = []
+
+    def spy(self, n_pruned, current_channels, round_to):
+        calls.append((n_pruned, current_channels, round_to))
+        return nearest(self, n_pruned, current_channels, round_to)
+
+    monkeypatch.setattr(cls, "_round_to", spy)
+    prune_once(make_tiny_model(), 0.3, round_to=8)
+    assert calls and all(r == 8 for _, _, r in calls)
+
+
+def test_a_torch_pruning_without_the_rounding_hook_is_refused(monkeypatch):
+    import torch_pruning as tp
+
+    from export.prune import _pruner_class
+
+    monkeypatch.delattr(tp.pruner.BasePruner, "_round_to")
+    _pruner_class.cache_clear()
+    try:
+        with pytest.raises(RuntimeError, match="torch-pruning"):
+            _pruner_class()
+    finally:
+        _pruner_class.cache_clear()
+
+
 def test_bad_pruning_targets(make_tiny_model):
     m = make_tiny_model()
     for kw in ({"size": 1.0}, {"size": 0.0}, {"macs": 1.5}, {"size": 0.2, "macs": 0.2}, {}):

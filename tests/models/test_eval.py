@@ -121,8 +121,7 @@ def _random_case(seed=0, n_img=40, nc=3):
 
 @pytest.mark.parametrize("backend", ["pycocotools", "faster-coco-eval"])
 def test_ground_truth_as_predictions_scores_one_and_perturbed_scores_lower(backend):
-    pytest.importorskip(backend.replace("-", "_"))
-    gts, _ = _random_case(1)
+    gts, _ = _random_case(1)  # both backends are dependencies of the train extra: none is skipped
     perfect = [np.c_[g[:, 1:5], np.full(len(g), 0.9), g[:, 0]] for g in gts]
     r = mt.coco_map(gts, perfect, 3, backend)
     assert r.map50 == pytest.approx(1.0) and r.map == pytest.approx(1.0)
@@ -144,7 +143,6 @@ def test_ground_truth_as_predictions_scores_one_and_perturbed_scores_lower(backe
 
 
 def test_coco_backends_agree():
-    pytest.importorskip("faster_coco_eval")
     gts, dets = _random_case(2, n_img=60)
     a = mt.coco_map(gts, dets, 3, "pycocotools")
     b = mt.coco_map(gts, dets, 3, "faster-coco-eval")

@@ -81,7 +81,7 @@ def test_label_lines_are_normalized_yolo_and_match_meta(small):
 
 
 def test_the_project_loader_reads_it(small):
-    data = pytest.importorskip("models.data")
+    import models.data as data
     cfg = data.load_data_config(small / "data.yaml")
     assert len(data.list_images(cfg, "train")) == 6
     for p in data.list_images(cfg, "val"):
