@@ -4,7 +4,7 @@ PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
 # Re-install when the dependency list changes.
-STAMP  := $(VENV)/.installed-$(shell cat pyproject.toml | cksum | cut -d' ' -f1)
+STAMP  := $(VENV)/.installed-$(shell cat pyproject.toml sim/pyproject.toml | cksum | cut -d' ' -f1)
 EXTRAS ?= train,bench,dev
 DEMO_ARGS ?=
 
@@ -15,18 +15,29 @@ help:
 	@echo "make test   - set up .venv and run the test suite"
 	@echo "make bench  - set up .venv and run the benchmark suite (edge-bench run)"
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml sim/pyproject.toml
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	@# torch first, pinned: it is a CPU build on this machine's disk; a bare `torch` would pull CUDA.
 	$(BIN)/python -m pip install --quiet "torch==2.13.0"
-	$(BIN)/python -m pip install --quiet -e ".[$(EXTRAS)]"
+	$(BIN)/python -m pip install --quiet -e ".[$(EXTRAS)]" -e ./sim
 	@rm -f $(VENV)/.installed-*
+	@touch $@
+
+# `make demo` needs only the robot runtime and the simulator: no torch (a fresh machine is ready in
+# about a minute). `make test` installs everything into the same .venv.
+DEMO_STAMP := $(VENV)/.demo-installed-$(shell cat pyproject.toml sim/pyproject.toml | cksum | cut -d' ' -f1)
+
+$(DEMO_STAMP): pyproject.toml sim/pyproject.toml
+	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet -e . -e ./sim
+	@rm -f $(VENV)/.demo-installed-*
 	@touch $@
 
 venv: $(STAMP)
 
-demo: $(STAMP)
+demo: $(DEMO_STAMP)
 	@# The on-robot daemon for 60 s on the synthetic rig with the committed demo bundle (docs/daemon.md).
 	$(BIN)/python -m edge.demo --duration 60 $(DEMO_ARGS)
 

@@ -25,7 +25,7 @@ class FrameError(UserError, ValueError):
 class Frame:
     """One camera image.
 
-    ``image`` is (H, W, 3) uint8 BGR (OpenCV's order, what cameras and ``edge.sim.render`` give).
+    ``image`` is (H, W, 3) uint8 BGR (OpenCV's order, what cameras and ``sim.render`` give).
     ``stamp`` is the sensor timestamp in seconds, ``seq`` the camera's sequence number;
     ``sharpness`` (variance of the Laplacian) and ``brightness`` (mean luma) are filled by the frame
     window on arrival (NaN when not computed).

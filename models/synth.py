@@ -3,7 +3,7 @@
     edge-models synth --out DIR --train N --val M [--test T] [--imgsz W H] [--seed S] [--workers K]
                       [--rig RIG] [--camera NAME ...] [--no-progress]
 
-Images come from :mod:`edge.sim` (the renderer the daemon's synthetic cameras reuse) through the
+Images come from :mod:`sim` (the renderer the daemon's synthetic cameras reuse) through the
 rig's camera models; see docs/sim.md for the world, the scene distribution and the layout of DIR.
 Everything is written into a temporary folder beside DIR and renamed at the end: a failed or
 interrupted run leaves nothing behind. This module imports no torch.
@@ -52,7 +52,7 @@ def _check_count(name: str, n: int) -> int:
 
 def run(args) -> int:
     from calib import load_rig
-    from edge.sim.dataset import synthesize
+    from models.simdata import synthesize
 
     n_train = _check_count("train", args.train)
     n_val = _check_count("val", args.val)

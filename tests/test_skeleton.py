@@ -8,13 +8,21 @@ import sys
 import pytest
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-FORBIDDEN = {"torch", "torch_pruning", "models", "export", "torchvision"}
+# The layers: calib <- edge <- sim <- models <- export <- bench (each imports only what is left of it).
+FORBIDDEN = {
+    "calib": {"edge", "sim", "models", "export", "bench", "torch", "torch_pruning", "torchvision"},
+    "edge": {"sim", "models", "export", "bench", "torch", "torch_pruning", "torchvision"},
+    "sim": {"models", "export", "bench", "torch", "torch_pruning", "torchvision"},
+}
+# the one place the robot runtime reaches the simulator: the synthetic source, imported when a config asks for it
+LAZY = {("edge/sources/__init__.py", "sim.source")}
 
 
-@pytest.mark.parametrize("pkg", ["edge", "calib"])
-def test_runtime_never_imports_torch_models_or_export(pkg):
+@pytest.mark.parametrize("pkg", sorted(FORBIDDEN))
+def test_each_layer_imports_only_the_layers_below(pkg):
     offenders = []
     for path in (ROOT / pkg).rglob("*.py"):
+        rel = str(path.relative_to(ROOT))
         tree = ast.parse(path.read_text(), filename=str(path))
         for node in ast.walk(tree):
             names = []
@@ -22,17 +30,19 @@ def test_runtime_never_imports_torch_models_or_export(pkg):
                 names = [a.name for a in node.names]
             elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
                 names = [node.module]
-            offenders += [f"{path.relative_to(ROOT)}:{node.lineno} {n}" for n in names if n.split(".")[0] in FORBIDDEN]
+            offenders += [f"{rel}:{node.lineno} {n}" for n in names
+                          if n.split(".")[0] in FORBIDDEN[pkg] and (rel, n) not in LAZY]
     assert not offenders, offenders
 
 
 def test_runtime_imports_without_torch():
-    # Import every edge/calib module in a fresh interpreter where torch cannot be imported.
+    # Import every edge/calib module in a fresh interpreter where torch, the workstation packages
+    # and the simulator cannot be imported (tests/test_robot_install.py does it on the real wheel).
     code = (
         "import sys, importlib, pkgutil\n"
         "class Block:\n"
         "    def find_spec(self, name, path=None, target=None):\n"
-        "        if name.split('.')[0] in ('torch', 'torch_pruning', 'models', 'export'):\n"
+        "        if name.split('.')[0] in ('torch', 'torch_pruning', 'models', 'export', 'bench', 'sim'):\n"
         "            raise ImportError('blocked ' + name)\n"
         "sys.meta_path.insert(0, Block())\n"
         "import edge, calib\n"

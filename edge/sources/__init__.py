@@ -2,7 +2,7 @@
 
 | kind        | loader            | what                                                             |
 |-------------|-------------------|------------------------------------------------------------------|
-| `synthetic` | `SyntheticSource` | the simulated 5-camera rig + LiDAR + odometry (edge.sim), GT     |
+| `synthetic` | `sim.source.SyntheticSource` | the simulated 5-camera rig + LiDAR + odometry (the `sim` package, loaded only when asked for), GT |
 | `opencv`    | `OpenCVSource`    | `cv2.VideoCapture`: V4L2 device, video file, RTSP/HTTP URL       |
 | `folder`    | `FolderSource`    | a folder of images with timestamps (file, names or a rate)       |
 | `bag`       | `BagSource`       | ROS1/ROS2 bags: Image, CompressedImage, PointCloud2, Odometry    |
@@ -31,9 +31,23 @@ from edge.sources.base import (
 )
 from edge.sources.folder import FolderConfig, FolderSource
 from edge.sources.opencv import OpenCVConfig, OpenCVSource
-from edge.sources.synthetic import SyntheticConfig, SyntheticSource
+from edge.sources.synthetic import SyntheticConfig
 
 SOURCE_KINDS = ("synthetic", "opencv", "folder", "bag")
+
+
+def synthetic_source():
+    """The simulator's source class (``sim.source.SyntheticSource``), imported now: the robot
+    install has no simulator, and a config that asks for it gets one line saying what to install."""
+    try:
+        from sim.source import SyntheticSource
+    except ImportError as exc:
+        from calib.errors import UserError
+
+        raise UserError(f"sources: kind synthetic needs the simulator, which is not installed here ({exc}); "
+                        "install it with `pip install ./sim` from the repository (make demo does), or use a "
+                        "camera, folder or bag source") from None
+    return SyntheticSource
 
 
 def make_loader(cfg, rig, where: str = "sources", base_dir: Path | None = None, progress: bool = True) -> SourceLoader:
@@ -41,7 +55,7 @@ def make_loader(cfg, rig, where: str = "sources", base_dir: Path | None = None, 
     if isinstance(cfg, SyntheticConfig):
         if cfg.cache_dir and base_dir is not None and not Path(cfg.cache_dir).expanduser().is_absolute():
             cfg = cfg.model_copy(update={"cache_dir": str(base_dir / cfg.cache_dir)})
-        return SyntheticSource(cfg, rig, progress=progress)
+        return synthetic_source()(cfg, rig, progress=progress)
     if isinstance(cfg, OpenCVConfig):
         if base_dir is not None and isinstance(cfg.uri, str) and "://" not in cfg.uri and not cfg.uri.isdigit() \
                 and not cfg.uri.startswith("/") and not cfg.uri.startswith("~"):
@@ -74,7 +88,7 @@ __all__ = [
     "Stream",
     "StreamInfo",
     "SyntheticConfig",
-    "SyntheticSource",
     "check_frame",
     "make_loader",
+    "synthetic_source",
 ]

@@ -29,13 +29,12 @@ from edge.sources import (
     OpenCVSource,
     Pacer,
     SyntheticConfig,
-    SyntheticSource,
     check_frame,
 )
 from edge.sources.base import BadCameraFrame
 from edge.sources.folder import read_timestamps, stamp_from_name
 from edge.sources.opencv import classify_uri
-from edge.sources.synthetic import cache_key
+from sim.source import SyntheticRunner, SyntheticSource, cache_key
 
 sys.path.insert(0, str(Path(__file__).parent))
 from _daemon_kit import small_rig  # noqa: E402
@@ -176,7 +175,7 @@ def test_lidar_and_odometry_streams(syn):
     hit = r > 0
     assert hit.mean() > 0.5 and r[hit].min() >= 0.29 and r[hit].max() <= 120.0
     # organized: point (ring, col) lies along that beam's ray
-    from edge.sim.lidar import lidar_rays
+    from sim.lidar import lidar_rays
 
     rays = lidar_rays(16, 512, *rig.lidar.vfov_deg).reshape(-1, 3)
     np.testing.assert_allclose(scan.points[hit] / r[hit, None], rays[hit], atol=1e-5)
@@ -224,7 +223,6 @@ def test_synthetic_source_bad_input(syn):
 
 
 def _faulty(syn, faults, speed=10.0):
-    from edge.sources.synthetic import SyntheticRunner
 
     cfg, rig, runner, _ = syn
     return SyntheticRunner(_with(cfg, faults=faults, speed=speed), rig, CAMS, runner.cache.path)

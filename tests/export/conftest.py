@@ -1,4 +1,4 @@
-"""Fixtures for the export tests: a tiny model checkpoint and a tiny drawn dataset (no edge.sim)."""
+"""Fixtures for the export tests: a tiny model checkpoint and a tiny drawn dataset (no sim)."""
 
 from __future__ import annotations
 

@@ -162,7 +162,7 @@ def test_existing_output_and_missing_parent(tmp_path, capsys):
 
 
 def test_a_failure_midway_leaves_nothing(tmp_path, monkeypatch):
-    from edge.sim import dataset
+    import models.simdata as dataset
 
     real = dataset._Worker.item
 

@@ -1,13 +1,13 @@
-"""edge.sim geometry: ray casts against hand-computed distances, and the tile binning is conservative."""
+"""sim geometry: ray casts against hand-computed distances, and the tile binning is conservative."""
 
 import math
 
 import numpy as np
 import pytest
 
-from edge.sim import kernels as G
-from edge.sim import shapes as S
-from edge.sim.world import make_world, simple_world
+from sim import kernels as G
+from sim import shapes as S
+from sim.world import make_world, simple_world
 
 
 def _cast(world, o, d, objects=True):

@@ -7,7 +7,7 @@ walls and on ledges; distractors in the artifacts' colours. Every object keeps i
 (:class:`WorldObject`): class, world pose, centre and extents.
 
 World frame: z up, the floor at z = 0, the passage starts at the origin heading +x.
-The numba kernels in :mod:`edge.sim.kernels` cast rays against :attr:`World.seg`,
+The numba kernels in :mod:`sim.kernels` cast rays against :attr:`World.seg`,
 :attr:`World.sec` and the packed primitive table :meth:`World.packed`.
 """
 
@@ -19,9 +19,9 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from edge.artifacts import ARTIFACTS, NAMES
-from edge.sim import kernels as G
-from edge.sim import shapes as S
-from edge.sim.noise import profile_table, surface_table
+from sim import kernels as G
+from sim import shapes as S
+from sim.noise import profile_table, surface_table
 
 KINDS = ("tunnel", "cave")
 ROLES = ("artifact", "distractor", "clutter")

@@ -1,4 +1,4 @@
-"""edge.sim.simulate_scan: ranges to known walls and objects against hand geometry; noise, limits, format."""
+"""sim.simulate_scan: ranges to known walls and objects against hand geometry; noise, limits, format."""
 
 from types import SimpleNamespace
 
@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from calib import load_rig
-from edge.sim import lidar_rays, make_route, make_world, simple_world, simulate_scan
-from edge.sim import shapes as S
+from sim import lidar_rays, make_route, make_world, simple_world, simulate_scan
+from sim import shapes as S
 
 RIG = load_rig("calib/rigs/d455x5.yaml")
 

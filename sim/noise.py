@@ -1,4 +1,4 @@
-"""Procedural noise for the synthetic world: periodic fractal tables (looked up by edge.sim.kernels).
+"""Procedural noise for the synthetic world: periodic fractal tables (looked up by sim.kernels).
 
 * :func:`surface_table` is a periodic 2D table of fractal noise with its analytic gradient, built
   once per process by FFT (a pure function of its arguments: ``functools.lru_cache`` only saves

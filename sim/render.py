@@ -1,7 +1,7 @@
 """Rendering the world through a calib camera model: image, instance map, depth and labels.
 
 One ray per pixel, from the camera model's own ``ray_grid()`` (so any distortion the model has
-is rendered exactly), cast by :mod:`edge.sim.kernels`. Shading is Lambertian with a specular
+is rendered exactly), cast by :mod:`sim.kernels`. Shading is Lambertian with a specular
 lobe for plastic, metal and retro-reflective tape, under the robot's headlights (spot cones with
 1/r^2 and angular falloff, fixed to the camera), the world's lamps (point lights) and a sparse
 ambient term; dust attenuates with distance. Then the sensor: optional motion blur (a linear
@@ -29,7 +29,7 @@ import cv2
 import numpy as np
 
 from edge.artifacts import NAMES
-from edge.sim import kernels as G
+from sim import kernels as G
 
 # =================================================================================================
 # settings and results

@@ -1,4 +1,4 @@
-"""Measure the synthetic world's cost: ``python -m edge.sim.benchmark [--images N] [--imgsz W H]``.
+"""Measure the synthetic world's cost: ``python -m bench.simbench [--images N] [--imgsz W H]``.
 
 Renders N scenes of the ``edge-models synth`` distribution in this process (one core) and prints
 the CPU time per image of each stage (scene building, rendering, JPEG encoding) and of one
@@ -19,7 +19,7 @@ import numpy as np
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m edge.sim.benchmark", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="python -m bench.simbench", description=__doc__.splitlines()[0])
     ap.add_argument("--images", type=int, default=40, help="scenes to render (default 40)")
     ap.add_argument("--imgsz", type=int, nargs=2, default=None, metavar=("W", "H"), help="default: native")
     ap.add_argument("--rig", default=None, help="rig file (default: the D455 x5 example rig)")
@@ -29,8 +29,8 @@ def main(argv=None) -> int:
 
     import calib
     from calib import load_rig
-    from edge.sim import dataset as D
-    from edge.sim import make_route, make_world, simulate_scan
+    import models.simdata as D
+    from sim import make_route, make_world, simulate_scan
 
     cv2.setNumThreads(1)
     rig = load_rig(args.rig or os.path.join(os.path.dirname(calib.__file__), "rigs", "d455x5.yaml"))

@@ -29,10 +29,10 @@ import cv2
 import numpy as np
 
 from edge.artifacts import ARTIFACTS, NAMES
-from edge.sim import kernels as G
-from edge.sim import shapes as S
-from edge.sim.render import Headlight, Renderer, RenderSettings, blur_from_motion
-from edge.sim.world import World, dress, passage, place_object
+from sim import kernels as G
+from sim import shapes as S
+from sim.render import Headlight, Renderer, RenderSettings, blur_from_motion
+from sim.world import World, dress, passage, place_object
 
 SPLITS = ("train", "val", "test")
 
@@ -406,7 +406,7 @@ def synthesize(out_dir, counts: dict, cameras: dict, rig, seed: int = 0, workers
                 fh.close()
         wall = time.perf_counter() - t_start
         summary = {
-            "generator": "edge.sim.dataset", "seed": int(seed), "width": W, "height": H,
+            "generator": "models.simdata", "seed": int(seed), "width": W, "height": H,
             "cameras": list(cameras), "rig": getattr(rig, "name", ""), "workers": int(workers),
             "counts": {s: int(counts.get(s, 0)) for s in splits}, "names": list(NAMES),
             "wall_s": round(wall, 2),
@@ -430,7 +430,7 @@ def synthesize(out_dir, counts: dict, cameras: dict, rig, seed: int = 0, workers
 def _warm_up() -> None:
     """Compile (or load from numba's cache) every kernel once in this process."""
     from calib.camera import PinholeCamera
-    from edge.sim.world import make_world
+    from sim.world import make_world
 
     cam = PinholeCamera(32, 24, 20.0, 20.0, 15.5, 11.5)
     w = make_world(0, "tunnel", length_m=30, n_artifacts=2, n_distractors=1)

@@ -1,4 +1,4 @@
-"""edge.sim worlds, artifact shapes and routes."""
+"""sim worlds, artifact shapes and routes."""
 
 import math
 
@@ -7,9 +7,9 @@ import pytest
 
 from calib import load_rig
 from edge.artifacts import ARTIFACTS, NAMES
-from edge.sim import Renderer, RenderSettings, make_route, make_world, simple_world
-from edge.sim import shapes as S
-from edge.sim.world import place_object
+from sim import Renderer, RenderSettings, make_route, make_world, simple_world
+from sim import shapes as S
+from sim.world import place_object
 
 RIG = load_rig("calib/rigs/d455x5.yaml")
 

@@ -1,7 +1,7 @@
 """The synthetic SubT world: tunnels and caves with artifacts, rendered through calib camera models.
 
 ```python
-from edge.sim import make_world, render, simulate_scan, RenderSettings, make_route
+from sim import make_world, render, simulate_scan, RenderSettings, make_route
 world = make_world(seed=0, kind="tunnel")       # geometry + artifacts (ground truth) + distractors
 out = render(world, cam.model, T_world_camera, RenderSettings(), rng)
 out.image, out.labels                           # (H,W,3) uint8 BGR; [Label(cls, name, box_xyxy, ...)]
@@ -11,10 +11,10 @@ route = make_route(world, speed_mps=1.0); route.pose(t)     # T_world_base along
 torch-free (edge/ never imports torch). See docs/sim.md.
 """
 
-from edge.sim.lidar import lidar_rays, simulate_scan
-from edge.sim.render import Headlight, Label, RenderOutput, Renderer, RenderSettings, blur_from_motion, render
-from edge.sim.route import Route, make_route
-from edge.sim.world import KINDS, World, WorldObject, make_world, place_object, simple_world
+from sim.lidar import lidar_rays, simulate_scan
+from sim.render import Headlight, Label, RenderOutput, Renderer, RenderSettings, blur_from_motion, render
+from sim.route import Route, make_route
+from sim.world import KINDS, World, WorldObject, make_world, place_object, simple_world
 
 __all__ = [
     "make_world",

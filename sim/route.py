@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from edge.sim import kernels as G
+from sim import kernels as G
 
 
 def _smoothstep(x):

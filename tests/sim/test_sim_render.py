@@ -1,4 +1,4 @@
-"""edge.sim.render: labels against an independent projection (OpenCV), occlusion, truncation,
+"""sim.render: labels against an independent projection (OpenCV), occlusion, truncation,
 determinism, the sensor and the motion-blur kernel."""
 
 import math
@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from calib.camera import FisheyeCamera, PinholeCamera
-from edge.sim import Renderer, RenderSettings, render, simple_world
-from edge.sim import shapes as S
-from edge.sim.render import line_kernel, motion_blur
+from sim import Renderer, RenderSettings, render, simple_world
+from sim import shapes as S
+from sim.render import line_kernel, motion_blur
 
 PIN = PinholeCamera(640, 400, 330.0, 329.0, 321.3, 198.7, [-0.0553, 0.0647, -0.00047, 0.00061, -0.0208])
 FISH = FisheyeCamera(640, 400, 230.0, 230.0, 319.5, 199.5, [0.02, -0.01, 0.003, -0.001])

@@ -14,7 +14,7 @@ import functools
 
 import numpy as np
 
-from edge.sim import kernels as G
+from sim import kernels as G
 
 TILE_BEAMS = 8
 TILE_COLS = 32
@@ -71,7 +71,7 @@ def simulate_scan(world, T_world_lidar, lidar, rng=None, *, noise_m: float = 0.0
     Returns (N,3) float32 points in the LiDAR frame; with ``with_index`` also (N,) int16 ring and
     column of each point. ``rng`` draws the noise seed (unless ``noise_seed`` fixes it).
     """
-    from edge.sim.render import _check_pose
+    from sim.render import _check_pose
 
     T = _check_pose(T_world_lidar, "T_world_lidar")
     beams, columns = int(lidar.beams), int(lidar.columns)
