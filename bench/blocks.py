@@ -18,7 +18,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from calib.errors import UserError
+from earlap.errors import UserError
 
 ROOT = Path(__file__).resolve().parents[1]
 DEMO_BUNDLE = ROOT / "edge" / "bundles" / "demo"
@@ -73,18 +73,23 @@ def ladder_block(bundle_dir: str | Path = DEMO_BUNDLE, relative_to: str | Path =
     return "\n".join(L) + "\n"
 
 
-def load_demo_results(results_dir: str | Path = RESULTS) -> list[dict]:
+def _load_results(name: str, schema: str, command: str, results_dir: str | Path) -> list[dict]:
+    """Every machine's ``bench/results/<machine>/NAME``, each with ``_machine_id``."""
     out = []
-    for p in sorted(Path(results_dir).glob("*/demo.json")):
+    for p in sorted(Path(results_dir).glob(f"*/{name}")):
         try:
             d = json.loads(p.read_text())
         except (OSError, json.JSONDecodeError) as exc:
-            raise UserError(f"{p}: not readable JSON ({exc}); rerun edge-bench demo on that machine") from None
-        if d.get("schema") != "earlap-demo-result":
-            raise UserError(f"{p}: not an edge-bench demo result (schema {d.get('schema')!r})")
+            raise UserError(f"{p}: not readable JSON ({exc}); rerun {command} on that machine") from None
+        if d.get("schema") != schema:
+            raise UserError(f"{p}: not an {command} result (schema {d.get('schema')!r})")
         d["_machine_id"] = p.parent.name
         out.append(d)
     return out
+
+
+def load_demo_results(results_dir: str | Path = RESULTS) -> list[dict]:
+    return _load_results("demo.json", "earlap-demo-result", "edge-bench demo", results_dir)
 
 
 def demo_block(results: list[dict]) -> str:
@@ -122,17 +127,7 @@ def demo_block(results: list[dict]) -> str:
 
 
 def load_jitter_results(results_dir: str | Path = RESULTS) -> list[dict]:
-    out = []
-    for p in sorted(Path(results_dir).glob("*/jitter.json")):
-        try:
-            d = json.loads(p.read_text())
-        except (OSError, json.JSONDecodeError) as exc:
-            raise UserError(f"{p}: not readable JSON ({exc}); rerun edge-bench jitter on that machine") from None
-        if d.get("schema") != "earlap-jitter":
-            raise UserError(f"{p}: not an edge-bench jitter result (schema {d.get('schema')!r})")
-        d["_machine_id"] = p.parent.name
-        out.append(d)
-    return out
+    return _load_results("jitter.json", "earlap-jitter", "edge-bench jitter", results_dir)
 
 
 def jitter_block(results: list[dict]) -> str:
@@ -153,7 +148,7 @@ def jitter_block(results: list[dict]) -> str:
 
 def update_blocks(readme: str | Path, blocks: dict[str, str]) -> bool:
     """Rewrite the named blocks of ``readme`` that it has markers for, atomically; True if it changed."""
-    from calib.atomic import atomic_write_text
+    from earlap.atomic import atomic_write_text
 
     p = Path(readme)
     text = p.read_text(encoding="utf-8")

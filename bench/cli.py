@@ -1,6 +1,6 @@
 """``edge-bench``: CPU benchmarks of every stage, side by side."""
 
-from calib._cli import dispatch
+from earlap.cli import dispatch
 
 COMMANDS = {
     "run": ("bench.suite", "run the benchmark suite and write tables, JSON and plots"),

@@ -21,7 +21,7 @@ import time
 from datetime import datetime, timezone
 from pathlib import Path
 
-from calib.errors import UserError
+from earlap.errors import UserError
 
 SCHEMA = "earlap-demo-result"
 
@@ -41,7 +41,7 @@ def record(summary: dict, command: list[str], machine: dict, wall_s: float) -> d
 
 def run(args) -> int:
     from bench.machine import machine_id, machine_info
-    from calib.atomic import atomic_write_text
+    from earlap.atomic import atomic_write_text
 
     if not (args.duration > 0):
         raise UserError(f"--duration {args.duration}: must be a positive number of seconds")

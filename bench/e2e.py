@@ -237,7 +237,7 @@ def measure_plan_latency(bundle_b1: Path, bundle_bn: Path | None, n_cameras: int
     """Latency of the Detector on the bundles, as the daemon's plan measures it:
     ``{1: LatencyStats, n: LatencyStats}`` (n only with a batch-n bundle)."""
     from edge.detector import Detector
-    from edge.scheduler import measure_latency
+    from edge.feasibility import measure_latency
 
     frames = sample_frames(max(n_cameras, 1), *frame_size)
     out = {}
@@ -266,10 +266,10 @@ def feasibility_rows(measured: list[dict], n_cameras: int = 5, rate_cfg=None, ex
     """One row per measured model/input: the scheduler's analysis of each plan.
 
     ``measured``: ``[{"model", "imgsz": (W, H), "gmacs", "latency": {batch: LatencyStats}}]``.
-    ``rate_cfg``: an ``edge.scheduler.RateConfig`` (default: the daemon's defaults);
+    ``rate_cfg``: an ``edge.feasibility.RateConfig`` (default: the daemon's defaults);
     ``extra_overhead_ms`` is added to its per-inference overhead (the frame conversion).
     """
-    from edge.scheduler import RateConfig, analyze
+    from edge.feasibility import RateConfig, analyze
 
     rc = rate_cfg or RateConfig()
     if extra_overhead_ms:

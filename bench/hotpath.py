@@ -387,7 +387,7 @@ def main(argv=None) -> int:
     print(head)
     print(table)
     if a.out:
-        from calib.atomic import atomic_path
+        from earlap.atomic import atomic_path
 
         a.out.mkdir(parents=True, exist_ok=True)
         with atomic_path(a.out / "before-after.json") as p:

@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from calib.errors import UserError
+from earlap.errors import UserError
 
 DEFAULT_VARIANTS = "inline:0.02,process:0.02,process:0.06"
 
@@ -139,7 +139,7 @@ def run(args) -> int:
     import tempfile
 
     from bench.machine import machine_id, machine_info
-    from calib.atomic import atomic_write_json
+    from earlap.atomic import atomic_write_json
 
     variants = parse_variants(args.variants)
     if not args.duration > 0 or args.repeats < 1:

@@ -98,14 +98,9 @@ def conv_graph(kernel: Kernel, precision: str, seed: int = 0, w_max: int = 127) 
 
 
 def _session(data: bytes, threads: int):
-    import onnxruntime as ort
+    from export.onnx_export import ort_session  # the robot's session options (edge.backends.ort)
 
-    so = ort.SessionOptions()
-    so.intra_op_num_threads = int(threads)
-    so.inter_op_num_threads = 1
-    so.log_severity_level = 3
-    so.add_session_config_entry("session.intra_op.allow_spinning", "0")
-    return ort.InferenceSession(data, so, providers=["CPUExecutionProvider"])
+    return ort_session(data, threads=threads)
 
 
 def measure_peak(kernel: Kernel, precision: str, threads: int, runs: int = 7, seed: int = 0) -> dict:

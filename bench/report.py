@@ -25,8 +25,8 @@ import math
 import os
 from pathlib import Path
 
-from calib.atomic import atomic_write_bytes, atomic_write_text
-from calib.errors import UserError
+from earlap.atomic import atomic_write_bytes, atomic_write_text
+from earlap.errors import UserError
 
 __all__ = [
     "BEGIN", "END", "atomic_write_bytes", "atomic_write_text", "fmt", "md_table", "render_markdown", "readme_section",

@@ -53,7 +53,6 @@ contribute, and the per-MAC ceiling of INT8 over FP32 on this kernel class
 
 from __future__ import annotations
 
-import inspect
 import logging
 import os
 import time
@@ -63,7 +62,7 @@ from pathlib import Path
 import numpy as np
 
 from bench.stats import summarize
-from calib.errors import UserError
+from earlap.errors import UserError
 
 log = logging.getLogger(__name__)
 
@@ -277,12 +276,12 @@ class GraphBuilder:
         """The FP32 core graph (float NCHW input) of a model, exported once."""
         p = self._name(f"{key}-core", imgsz, batch)
         if not p.exists():
-            from export.onnx_export import prepare_for_export, save_onnx
+            from export.onnx_export import export_core, prepare_for_export, save_onnx
 
             t0 = time.perf_counter()
             channels = "bgr" if key == "relu" else "rgb"
             prepared = prepare_for_export(self.model(key), channels)
-            save_onnx(_export_core(prepared, imgsz, batch), p)
+            save_onnx(export_core(prepared, imgsz, batch=batch), p)
             self.build_s[p.name] = time.perf_counter() - t0
         return p
 
@@ -363,33 +362,6 @@ class GraphBuilder:
             save_onnx(attach_image_input(onnx.load(str(src)), fold_first_q=fold), dst)
             self.build_s[dst.name] = time.perf_counter() - t0
         return dst
-
-
-def _export_core(prepared, imgsz, batch: int):
-    """export.onnx_export.export_core at a static batch (batch 1: the function itself)."""
-    from export.onnx_export import export_core
-
-    if batch == 1:
-        return export_core(prepared, imgsz)
-    if "batch" in inspect.signature(export_core).parameters:
-        return export_core(prepared, imgsz, batch=batch)
-    # export_core traces batch 1 only: trace at this batch the same way (TorchScript exporter,
-    # opset 17, constant folding) and simplify with export's own function.
-    import io
-    import warnings
-
-    import onnx
-    import torch
-
-    from export.onnx_export import DEFAULT_OPSET, INPUT_NAME, OUTPUT_NAME, simplify
-
-    w, h = imgsz
-    buf = io.BytesIO()
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        torch.onnx.export(prepared, (torch.zeros(batch, 3, h, w),), buf, dynamo=False, opset_version=DEFAULT_OPSET,
-                          do_constant_folding=True, input_names=[INPUT_NAME], output_names=[OUTPUT_NAME])
-    return simplify(onnx.load_from_string(buf.getvalue()))
 
 
 # ---------------------------------------------------------------------------------------------- timing

@@ -30,7 +30,7 @@ import time
 from datetime import datetime, timezone
 from pathlib import Path
 
-from calib.errors import UserError
+from earlap.errors import UserError
 
 log = logging.getLogger(__name__)
 

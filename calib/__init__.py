@@ -4,12 +4,10 @@ See docs/calib.md (conventions, rig file schema, commands) and docs/interfaces.m
 """
 
 from calib.camera import CameraModel, FisheyeCamera, PinholeCamera, make_camera_model
-from calib.errors import UserError
 from calib.io import load_rig, parse_rig, read_scan, save_rig
 from calib.rig import BASE, Camera, Lidar, Rig, invert_transform, transform_points
 
 __all__ = [
-    "UserError",
     "CameraModel",
     "PinholeCamera",
     "FisheyeCamera",

@@ -1,6 +1,6 @@
 """``edge-calib``: rig files: check, overlay, import."""
 
-from calib._cli import dispatch
+from earlap.cli import dispatch
 
 COMMANDS = {
     "check": ("calib.commands.check", "validate a rig file and summarize camera coverage"),

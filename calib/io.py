@@ -1,6 +1,6 @@
 """Rig files (schema ``earlap-rig`` version 1), ROS camera_info and Kalibr camchain import, LiDAR scan files.
 
-Every problem a user can cause is a :class:`calib.errors.UserError` with one line:
+Every problem a user can cause is a :class:`earlap.errors.UserError` with one line:
 ``FILE:LINE: KEY: what is wrong; what to do``.
 """
 
@@ -15,7 +15,7 @@ import numpy as np
 import yaml
 
 from calib.camera import CameraModel, make_camera_model
-from calib.errors import UserError
+from earlap.errors import UserError
 from calib.rig import (
     BASE,
     NAME_RE,
@@ -58,8 +58,8 @@ _LIDAR_KEYS = {"name", "beams", "columns", "vfov_deg", "range_m", "min_range_m",
 _TRANSFORM_KEYS = {"translation", "rpy_deg", "quaternion_xyzw", "matrix"}
 
 
-# ---- atomic writes: calib.atomic (re-exported here for existing callers) -------------------------
-from calib.atomic import atomic_write_bytes, atomic_write_text  # noqa: E402,F401
+# ---- atomic writes: earlap.atomic (re-exported here for existing callers) -------------------------
+from earlap.atomic import atomic_write_bytes, atomic_write_text  # noqa: E402,F401
 
 
 # ---- YAML with line numbers and duplicate-key detection -------------------------------------------

@@ -31,8 +31,8 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from calib.atomic import atomic_write_text
-from calib.errors import UserError
+from earlap.atomic import atomic_write_text
+from earlap.errors import UserError
 from edge.isa import INT8_FORMS, ISA_NAMES, form_isa
 
 SCHEMA = "earlap-bundle"

@@ -1,6 +1,6 @@
 """``edge``: the on-robot daemon and its tools."""
 
-from calib._cli import dispatch
+from earlap.cli import dispatch
 
 COMMANDS = {
     "run": ("edge.commands.run", "run the on-robot daemon (no config: the synthetic demo)"),

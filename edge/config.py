@@ -2,7 +2,7 @@
 
 :func:`load_config` reads the YAML, validates it into :class:`DaemonConfig` (pydantic, every
 section ``extra="forbid"``: a misspelt key is an error) and raises one
-:class:`calib.errors.UserError` line naming the file, the key, its line and the reason.
+:class:`earlap.errors.UserError` line naming the file, the key, its line and the reason.
 Paths (``rig``, ``bundle``, file sources) are relative to the config file's folder;
 ``pkg:calib/rigs/d455x5.yaml`` names a file inside the installed packages (what the packaged
 ``demo.yaml`` uses). Every section and its defaults: docs/daemon.md and
@@ -20,11 +20,11 @@ from typing import Annotated, Literal, Union
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from calib.errors import UserError
+from earlap.errors import UserError
 from edge.color import ColorFilterConfig
 from edge.comms import CommsConfig
 from edge.reconciler import ReconcilerConfig
-from edge.scheduler import RateConfig
+from edge.feasibility import RateConfig
 from edge.sources.bag import BagConfig
 from edge.sources.folder import FolderConfig
 from edge.sources.opencv import OpenCVConfig

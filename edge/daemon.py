@@ -39,15 +39,16 @@ from pathlib import Path
 
 import numpy as np
 
-from calib.atomic import atomic_write_json
-from calib.errors import UserError
+from earlap.atomic import atomic_write_json
+from earlap.errors import UserError
 from edge.config import DaemonConfig, resolve_path
 from edge.intake import Intake, ScanBuffer, lower_priority
 from edge.logutil import ErrorCounts, setup_logging
 from edge.metrics import CpuMeter, MetricsServer
 from edge.rateplan import InfeasiblePlan, choose_rung, make_detector, nv12_conversion_ms, rung_order, sample_frames
 from edge.runreport import run_summary, snapshot, status_line
-from edge.scheduler import MonotonicClock, PlanAnalysis, Scheduler
+from edge.feasibility import PlanAnalysis
+from edge.scheduler import MonotonicClock, Scheduler
 
 log = logging.getLogger("edge.daemon")
 

@@ -15,7 +15,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from calib.errors import run_cli
+from earlap.errors import run_cli
 
 
 def main(argv=None) -> int:
@@ -27,7 +27,7 @@ def main(argv=None) -> int:
         p.add_argument("--mode", choices=["strict", "best-effort"], help="override the config's mode")
         p.add_argument("--status", dest="status", action="store_true", default=None, help="force the live status line")
         args = p.parse_args(argv)
-        from calib._cli import configure_logging
+        from earlap.cli import configure_logging
 
         configure_logging()
         import logging

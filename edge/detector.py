@@ -8,7 +8,7 @@
 
 Loading checks the bundle (schema, sha256 of every file), opens ONE session on the graph for the
 target, and checks the graph's input and output names, shapes and dtypes against ``bundle.json``;
-each failure is a one-line :class:`calib.errors.UserError` at load time. A call letterboxes the
+each failure is a one-line :class:`earlap.errors.UserError` at load time. A call letterboxes the
 frames into preallocated batch slots (``edge.preprocess``), runs the graph in chunks of its static
 batch (the last chunk padded), decodes, applies the per-class thresholds and class-aware NMS
 (``edge.postprocess``) and maps boxes back to source pixels.
@@ -41,7 +41,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from calib.errors import UserError
+from earlap.errors import UserError
 from edge.backends.base import Runner, TensorSpec
 from edge.backends.ort import OrtSessionLoader, TensorRTOptions
 from edge.bundle import Bundle, GraphEntry, load_bundle

@@ -20,7 +20,8 @@ from collections.abc import Callable
 
 import numpy as np
 
-from edge.sources.base import BadCameraFrame, CameraFrame, Pose, Scan, Stream, check_frame
+from edge.sources.base import CameraFrame, Pose, Scan, Stream, check_frame
+from edge.types import FrameError
 
 log = logging.getLogger("edge.intake")
 
@@ -157,7 +158,7 @@ class Intake:
 
     def take(self, item, kind: str, name: str, cpu=NO_CPU) -> None:
         """One delivered item into its buffer (or counted as bad)."""
-        from edge.sharpness import BadFrame, frame_stats
+        from edge.sharpness import frame_stats
 
         now = time.monotonic()
         st = self.stats[name]
@@ -166,13 +167,13 @@ class Intake:
             t0 = time.thread_time()
             try:
                 if not isinstance(item, CameraFrame):
-                    raise BadCameraFrame(f"stream yielded a {type(item).__name__}", "type")
+                    raise FrameError(f"stream yielded a {type(item).__name__}", "type")
                 check_frame(item)
                 view, layout = item.luma_view()
                 s = frame_stats(view, layout, self.sharpness)
-            except (BadCameraFrame, BadFrame) as exc:
+            except FrameError as exc:
                 st["bad"] += 1
-                reason = getattr(exc, "reason", "bad")
+                reason = exc.reason
                 st["bad_reasons"][reason] = st["bad_reasons"].get(reason, 0) + 1
                 self.count(f"bad_frame:{name}", detail=str(exc))
                 cpu.add("intake", time.thread_time() - t0)

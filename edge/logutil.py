@@ -18,7 +18,7 @@ from collections.abc import Callable
 from datetime import datetime, timezone
 from pathlib import Path
 
-from calib._cli import StderrHandler
+from earlap.cli import StderrHandler
 
 TEXT_FORMAT = "%(asctime)s %(levelname)s %(name)s: %(message)s"
 
@@ -45,7 +45,7 @@ class JsonFormatter(logging.Formatter):
 
 def setup_logging(fmt: str = "text", level: str = "info", file: Path | None = None) -> list[logging.Handler]:
     """Replace the root handlers: stderr (text or JSON lines) and optionally a file (same format).
-    (The other commands' ``calib._cli.configure_logging`` adds one stderr handler and keeps the
+    (The other commands' ``earlap.cli.configure_logging`` adds one stderr handler and keeps the
     rest; the daemon owns the process's logging and replaces them all.)"""
     root = logging.getLogger()
     for h in list(root.handlers):

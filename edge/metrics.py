@@ -197,7 +197,7 @@ class MetricsServer:
         try:
             self.httpd = ThreadingHTTPServer((host, port), _Handler)
         except OSError as exc:
-            from calib.errors import UserError
+            from earlap.errors import UserError
 
             raise UserError(f"metrics: cannot listen on {host}:{port} ({exc.strerror}); set metrics.port "
                             "(0 = any free port) or metrics.enabled: false") from None

@@ -40,8 +40,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from calib.atomic import atomic_open, fsync_dir
-from calib.errors import UserError
+from earlap.atomic import atomic_open, fsync_dir
+from earlap.errors import UserError
 from edge.comms import Report
 
 __all__ = ["Outbox", "PendingRef", "OUTBOX_SCHEMA", "OUTBOX_VERSION", "fsync_dir"]

@@ -2,7 +2,7 @@
 
 :func:`choose_rung` measures the detector of each rung, most accurate first
 (:func:`rung_order`), on frames of the cameras' size (:func:`sample_frames`), analyses the round
-robin and batch plans (``edge.scheduler.analyze``: p95 of 30 runs against the period's budget,
+robin and batch plans (``edge.feasibility.analyze``: p95 of 30 runs against the period's budget,
 after a 5-run screen that drops a rung whose median is already far over it) and keeps the first
 rung whose plan is feasible; strict mode refuses (:class:`InfeasiblePlan`) when none is, best
 effort takes the one with the least deficit. The choice and what it costs in val mAP50 against
@@ -17,8 +17,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from calib.errors import UserError
-from edge.scheduler import PlanAnalysis, analyze, measure_latency
+from earlap.errors import UserError
+from edge.feasibility import PlanAnalysis, analyze, measure_latency
 
 __all__ = ["InfeasiblePlan", "RungChoice", "choose_rung", "make_detector", "measure_rung", "nv12_conversion_ms", "rung_order",
            "sample_frames"]

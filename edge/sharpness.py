@@ -36,7 +36,7 @@ Accepted images (all uint8, any size >= 3x3): ``gray``/``y`` (H, W) or (H, W, 1)
 and 4 as BGRA (OpenCV's convention). C-contiguous buffers are read in place; other strides are
 copied first. YUV buffers: :func:`y_plane` returns the Y plane of NV12, NV21, I420, YV12 (a
 view) and YUYV, UYVY (a strided view, copied when scored). Anything else raises
-:class:`BadFrame` (a ``ValueError``) with a one-line reason, which the frame window counts.
+:class:`FrameError` (a ``ValueError``) with a one-line reason, which the frame window counts.
 """
 
 from __future__ import annotations
@@ -46,8 +46,9 @@ from typing import NamedTuple
 import numba
 import numpy as np
 
+from edge.types import FrameError
+
 __all__ = [
-    "BadFrame",
     "FrameStats",
     "LAYOUTS",
     "MODES",
@@ -66,15 +67,6 @@ _SEG = 2048
 
 LAYOUTS = ("auto", "bgr", "rgb", "bgra", "rgba", "gray", "y")
 _CHANNELS = {"bgr": 3, "rgb": 3, "bgra": 4, "rgba": 4, "gray": 1, "y": 1}
-
-
-class BadFrame(ValueError):
-    """A frame that cannot be scored. ``reason`` is a short key for counters: ``none``, ``type``,
-    ``dtype``, ``shape``, ``layout``, ``size`` or ``yuv``; the message says what and what to do."""
-
-    def __init__(self, message: str, reason: str = "other"):
-        super().__init__(message)
-        self.reason = reason
 
 
 class FrameStats(NamedTuple):
@@ -246,13 +238,13 @@ _KERNELS = {"bgr": _stats_bgr, "rgb": _stats_rgb, "bgra": _stats_bgra, "rgba": _
 def _check(image, layout: str):
     """Validate and normalise: returns (2-D C-contiguous uint8 rows, width, layout)."""
     if image is None:
-        raise BadFrame("no image (None)", "none")
+        raise FrameError("no image (None)", "none")
     if not isinstance(image, np.ndarray):
-        raise BadFrame(f"image is a {type(image).__name__}, expected a numpy uint8 array", "type")
+        raise FrameError(f"image is a {type(image).__name__}, expected a numpy uint8 array", "type")
     if image.dtype != np.uint8:
-        raise BadFrame(f"image dtype is {image.dtype}, expected uint8", "dtype")
+        raise FrameError(f"image dtype is {image.dtype}, expected uint8", "dtype")
     if layout not in LAYOUTS:
-        raise BadFrame(f"unknown layout {layout!r}; expected one of {', '.join(LAYOUTS)}", "layout")
+        raise FrameError(f"unknown layout {layout!r}; expected one of {', '.join(LAYOUTS)}", "layout")
     if image.ndim == 3 and image.shape[2] == 1:
         image = image[:, :, 0]
     if image.ndim == 2:
@@ -260,14 +252,14 @@ def _check(image, layout: str):
     elif image.ndim == 3 and image.shape[2] in (3, 4):
         nch = image.shape[2]
     else:
-        raise BadFrame(f"image shape {image.shape}: expected (H, W), (H, W, 1), (H, W, 3) or (H, W, 4)", "shape")
+        raise FrameError(f"image shape {image.shape}: expected (H, W), (H, W, 1), (H, W, 3) or (H, W, 4)", "shape")
     if layout == "auto":
         layout = {1: "gray", 3: "bgr", 4: "bgra"}[nch]
     if _CHANNELS[layout] != nch:
-        raise BadFrame(f"layout {layout!r} needs {_CHANNELS[layout]} channel(s), image has {nch} (shape {image.shape})", "layout")
+        raise FrameError(f"layout {layout!r} needs {_CHANNELS[layout]} channel(s), image has {nch} (shape {image.shape})", "layout")
     h, w = image.shape[:2]
     if h < 3 or w < 3:
-        raise BadFrame(f"image {w}x{h} is too small: sharpness needs at least 3x3 pixels", "size")
+        raise FrameError(f"image {w}x{h} is too small: sharpness needs at least 3x3 pixels", "size")
     if not image.flags.c_contiguous:
         image = np.ascontiguousarray(image)
     if nch == 1:
@@ -300,7 +292,7 @@ def frame_stats(image, layout: str = "auto", mode="full") -> FrameStats:
     ``mode="full"`` is exact: equals ``cv2.Laplacian(gray, cv2.CV_64F).var()`` and ``gray.mean()``.
     ``mode="fast"`` evaluates the same full-resolution Laplacian on bands of 8 rows out of every
     16 (interior rows only) and so costs a bit more than half; ``(band, period)`` picks another
-    sample. Raises :class:`BadFrame` for an image it cannot score.
+    sample. Raises :class:`FrameError` for an image it cannot score.
     """
     band, period = _sample(mode)
     src, w, layout = _check(image, layout)
@@ -337,24 +329,24 @@ def y_plane(buffer, width: int, height: int, fmt: str = "nv12") -> np.ndarray:
     planar 4:2:0 (``nv12``, ``nv21``, ``i420``, ``yv12``: the Y plane is the first
     ``width*height`` bytes, rows unpadded) or packed 4:2:2 (``yuyv``/``yuy2``-order, ``uyvy``:
     ``2*width*height`` bytes, Y is every other byte: a strided view, copied when scored).
-    Raises :class:`BadFrame` if the buffer has the wrong size or type.
+    Raises :class:`FrameError` if the buffer has the wrong size or type.
     """
     if buffer is None or not isinstance(buffer, np.ndarray) or buffer.dtype != np.uint8:
-        raise BadFrame(f"YUV buffer must be a uint8 numpy array, got {type(buffer).__name__}", "yuv")
+        raise FrameError(f"YUV buffer must be a uint8 numpy array, got {type(buffer).__name__}", "yuv")
     if fmt not in _YUV_FORMATS:
-        raise BadFrame(f"unknown YUV format {fmt!r}; expected one of {', '.join(_YUV_FORMATS)}", "yuv")
+        raise FrameError(f"unknown YUV format {fmt!r}; expected one of {', '.join(_YUV_FORMATS)}", "yuv")
     width, height = int(width), int(height)
     if width < 1 or height < 1:
-        raise BadFrame(f"YUV frame size {width}x{height} must be positive", "yuv")
+        raise FrameError(f"YUV frame size {width}x{height} must be positive", "yuv")
     flat = buffer.reshape(-1) if buffer.flags.c_contiguous else np.ascontiguousarray(buffer).reshape(-1)
     if fmt in ("yuyv", "uyvy"):
         need = 2 * width * height
         if flat.size != need:
-            raise BadFrame(f"{fmt} {width}x{height} needs {need} bytes, buffer has {flat.size}", "yuv")
+            raise FrameError(f"{fmt} {width}x{height} needs {need} bytes, buffer has {flat.size}", "yuv")
         return flat.reshape(height, width, 2)[:, :, 0 if fmt == "yuyv" else 1]
     if width % 2 or height % 2:
-        raise BadFrame(f"{fmt} needs an even width and height, got {width}x{height}", "yuv")
+        raise FrameError(f"{fmt} needs an even width and height, got {width}x{height}", "yuv")
     need = width * height * 3 // 2
     if flat.size != need:
-        raise BadFrame(f"{fmt} {width}x{height} needs {need} bytes, buffer has {flat.size}", "yuv")
+        raise FrameError(f"{fmt} {width}x{height} needs {need} bytes, buffer has {flat.size}", "yuv")
     return flat[: width * height].reshape(height, width)

@@ -44,8 +44,8 @@ from pathlib import Path
 import zmq
 from pydantic import BaseModel, ConfigDict, Field
 
-from calib.atomic import atomic_write_bytes
-from calib.errors import UserError
+from earlap.atomic import atomic_write_bytes
+from earlap.errors import UserError
 from edge.comms import ID_RE, Report
 from edge.outbox import Outbox, fsync_dir
 

@@ -11,14 +11,21 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from calib.errors import UserError
+from earlap.errors import UserError
 
 
 class FrameError(UserError, ValueError):
-    """A frame the detector cannot use (None, wrong dtype, wrong shape); the message is one line.
+    """A frame the runtime cannot use (None, wrong type, dtype, shape, format, stamp), from any
+    stage that checks one (the source's buffer check, the sharpness score, the detector); the
+    message is one line, ``reason`` a short key the counters use (``none``, ``type``, ``dtype``,
+    ``shape``, ``format``, ``layout``, ``size``, ``chroma``, ``yuv``, ``stamp``, ``other``).
 
     A ``UserError`` so a command prints it as one line; a ``ValueError`` for library callers.
     """
+
+    def __init__(self, message: str, reason: str = "other"):
+        super().__init__(message)
+        self.reason = reason
 
 
 @dataclass(eq=False)

@@ -20,7 +20,7 @@ Rules (all counted in :meth:`FrameWindow.stats`, none raise):
   restart): the window is cleared and restarts from the new clock (``clock_resets``). A frame far
   in the future simply ages everything else out.
 * bad input: a non-finite timestamp or sharpness is rejected (``bad``); :meth:`offer` also scores
-  the image itself and counts a :class:`edge.sharpness.BadFrame` by its reason (``bad``).
+  the image itself and counts a :class:`edge.types.FrameError` by its reason (``bad``).
 
 The best frame is the sharpest; ties go to the newest (largest timestamp, then largest sequence
 number). Thread safe: one lock guards the slots; scoring in :meth:`offer` runs outside it.
@@ -35,13 +35,14 @@ from typing import Any
 
 import numpy as np
 
-from edge.sharpness import BadFrame, frame_stats
+from edge.sharpness import frame_stats
+from edge.types import FrameError
 
-__all__ = ["Frame", "FrameWindow"]
+__all__ = ["WindowEntry", "FrameWindow"]
 
 
 @dataclass(frozen=True, slots=True)
-class Frame:
+class WindowEntry:
     """One window entry. ``image`` is a reference (never copied): the camera must not reuse it."""
 
     image: Any
@@ -64,7 +65,7 @@ class FrameWindow:
         self.capacity = int(capacity)
         self.max_age_s = float(max_age_s)
         self.reset_after = int(reset_after)
-        self._slots: list[Frame | None] = [None] * self.capacity
+        self._slots: list[WindowEntry | None] = [None] * self.capacity
         self._count = 0
         self._newest = -math.inf  # newest sensor timestamp seen (the age reference)
         self._late_run = 0
@@ -86,7 +87,7 @@ class FrameWindow:
         """Score ``image`` (outside the lock) and push it; a bad frame is counted, never raised."""
         try:
             stats = frame_stats(image, layout, mode)
-        except BadFrame as exc:
+        except FrameError as exc:
             return self._reject(exc.reason)
         return self.push(image, stats.sharpness, stats.brightness, stamp, seq)
 
@@ -123,20 +124,20 @@ class FrameWindow:
                 if (stamp, seq) < (victim.stamp, victim.seq):
                     return False  # full, and the new frame is the oldest of all: it is the one dropped
                 self._count -= 1
-            self._slots[slot] = Frame(image, sharpness, brightness, stamp, seq)
+            self._slots[slot] = WindowEntry(image, sharpness, brightness, stamp, seq)
             self._count += 1
             self._stats["pushed"] += 1
             return True
 
     # -- scheduler side ------------------------------------------------------------------------
-    def best(self, now: float | None = None) -> Frame | None:
+    def best(self, now: float | None = None) -> WindowEntry | None:
         """The sharpest frame (ties: newest), or None if the window is empty. Keeps the window."""
         with self._lock:
             if now is not None:
                 self._drop_older_than(float(now) - self.max_age_s)
             return self._best()
 
-    def take_best(self, now: float | None = None) -> Frame | None:
+    def take_best(self, now: float | None = None) -> WindowEntry | None:
         """The sharpest frame, and clear the window (the detector slot consumed it)."""
         with self._lock:
             if now is not None:
@@ -148,14 +149,14 @@ class FrameWindow:
                 self._clear()
             return frame
 
-    def frames(self) -> list[Frame]:
+    def frames(self) -> list[WindowEntry]:
         """The frames held, oldest first (a snapshot)."""
         with self._lock:
             return sorted((f for f in self._slots if f is not None), key=lambda f: (f.stamp, f.seq))
 
     def stats(self) -> dict[str, int]:
         """Counters since construction (a snapshot), plus ``held`` (frames in the window now) and
-        ``bad_<reason>`` per rejection reason (a :attr:`BadFrame.reason`, ``non-finite``, ``unreadable``)."""
+        ``bad_<reason>`` per rejection reason (a :attr:`FrameError.reason`, ``non-finite``, ``unreadable``)."""
         with self._lock:
             out = dict(self._stats, held=self._count)
             out.update({f"bad_{k}": v for k, v in self._bad_reasons.items()})
@@ -171,7 +172,7 @@ class FrameWindow:
             self._bad_reasons[reason] = self._bad_reasons.get(reason, 0) + 1
         return False
 
-    def _best(self) -> Frame | None:
+    def _best(self) -> WindowEntry | None:
         best = None
         for f in self._slots:
             if f is not None and (

@@ -22,12 +22,25 @@ from pathlib import Path
 
 import numpy as np
 
-from calib.errors import UserError
+import models
+from earlap.atomic import atomic_write_text, default_file_mode, json_safe
+from edge.bundle import file_entry, load_bundle, sha256_file
+from edge.isa import exact_forms, form_isa, host_isa
+from export import bundle as bw
+from export import quantize as qz
+from export import tensorrt as trt
+from export.activation import swap_to_relu
+from export.calibration import CalibrationReader, list_calibration_images, load_letterboxed
+from export.lint import lint_model
+from export.onnx_export import (attach_image_input, check_imgsz, export_fp32, full_check, metadata, save_onnx, set_metadata,
+                                tool_version)
+from earlap.errors import OptionError, UserError
+from export.options import DEFAULT_IMGSZ, BuildOptions, for_cli, options_from_args
+from export.prune import count_macs, count_params, prune_to_target
+from export.report import cpu_name, render_report
+from models.data import load_data_config
 
 log = logging.getLogger("export.build")
-
-DEFAULT_IMGSZ = (1280, 768)
-
 
 # --------------------------------------------------------------------------------------------------
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -88,88 +101,23 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     o.add_argument("--seed", type=int, default=0, help="fine-tune seed (default 0)")
 
 
-def _targets(text: str) -> list[str]:
-    items = [t.strip() for t in text.split(",") if t.strip()]
-    bad = [t for t in items if t not in ("cpu", "tensorrt")]
-    if bad or not items:
-        raise UserError(f"--targets {text!r}: give cpu, tensorrt or cpu,tensorrt")
-    return sorted(set(items), key=items.index)
-
-
-def check_args(args) -> dict:
-    """Every flag combination that cannot work fails here, before any work."""
-    out = Path(args.out)
+def check_inputs(out: Path, opts: BuildOptions) -> dict:
+    """What the options point at (the output folder, the dataset, the calibration images), checked
+    before any work; the options themselves were checked when they were made."""
     if out.exists():
-        raise UserError(f"--out {out}: already exists; give a new folder (builds never overwrite a bundle)")
+        raise OptionError("{out} " + str(out) + ": already exists; give a new folder (builds never overwrite a bundle)", "out")
     if not out.parent.exists():
-        raise UserError(f"--out {out}: parent folder {out.parent} does not exist; create it first")
-    w, h = args.imgsz
-    if w <= 0 or h <= 0:
-        raise UserError(f"--imgsz {w} {h}: must be positive")
-    for flag, v in (("--prune-size", args.prune_size), ("--prune-macs", args.prune_macs)):
-        if v is not None and not 0.0 < v < 1.0:
-            raise UserError(f"{flag} {v}: a fraction to remove, must be in (0, 1)")
-    if args.round_to < 1:
-        raise UserError(f"--round-to {args.round_to}: must be >= 1")
-    if args.int8 and not args.calib:
-        raise UserError("--int8 needs calibration images: give --calib DIR or --calib DATA.yaml")
-    if args.calib and not args.int8:
-        raise UserError("--calib is only used with --int8; add --int8 or drop --calib")
-    targets = _targets(args.targets)
-    if args.targets != "cpu,tensorrt" and not args.int8:
-        raise UserError("--targets selects INT8 graphs; add --int8")
-    if args.epochs < 0:
-        raise UserError(f"--epochs {args.epochs}: must be >= 0")
-    if not args.distill_weight >= 0:
-        raise UserError(f"--distill-weight {args.distill_weight}: must be >= 0")
-    if args.epochs and not args.data:
-        raise UserError("--epochs fine-tunes on a dataset: give --data DATA.yaml")
-    if args.epochs and args.prune_size is None and args.prune_macs is None and not args.relu:
-        raise UserError("--epochs fine-tunes after pruning or the ReLU swap: add --prune-size/--prune-macs or --relu")
-    if args.max_drop is not None and not args.data:
-        raise UserError("--max-drop compares mAP between stages: give --data DATA.yaml")
-    if args.max_drop is not None and args.max_drop < 0:
-        raise UserError(f"--max-drop {args.max_drop}: must be >= 0")
-    if args.opset < 17:
-        raise UserError(f"--opset {args.opset}: must be >= 17")
-    if args.channels == "bgr" and not args.image_input:
-        log.info("--channels bgr without --image-input: the float graphs take BGR planes")
-    from edge.isa import INT8_FORMS
-
-    forms = [f.strip() for f in args.cpu_forms.split(",") if f.strip()]
-    bad = [f for f in forms if f not in INT8_FORMS]
-    if bad or not forms:
-        raise UserError(f"--cpu-forms {args.cpu_forms!r}: give INT8 forms from {', '.join(INT8_FORMS)}")
-    forms = list(dict.fromkeys(forms))
-    ladder = []
-    for item in [t.strip() for t in args.ladder.split(",") if t.strip()]:
-        try:
-            lw, lh = (int(v) for v in item.lower().split("x"))
-        except ValueError:
-            raise UserError(f"--ladder {args.ladder!r}: {item!r} is not WxH (e.g. 640x384)") from None
-        if lw <= 0 or lh <= 0 or (lw, lh) == (w, h) or (lw, lh) in ladder:
-            raise UserError(f"--ladder {args.ladder!r}: {item!r} must be a positive size other than --imgsz and listed once")
-        if lw * lh > w * h:
-            raise UserError(f"--ladder {args.ladder!r}: {item!r} is larger than --imgsz {w} {h}; the ladder goes down")
-        ladder.append((lw, lh))
-    if args.calib_images < 1:
-        raise UserError(f"--calib-images {args.calib_images}: must be >= 1")
-    if args.val_images is not None and args.val_images < 1:
-        raise UserError(f"--val-images {args.val_images}: must be >= 1")
+        raise OptionError("{out} " + str(out) + f": parent folder {out.parent} does not exist; create it first", "out")
+    if opts.channels == "bgr" and not opts.image_input:
+        log.info("channels bgr without image_input: the float graphs take BGR planes")
     data = None
-    if args.data:
-        from models.data import load_data_config
-
-        data = load_data_config(args.data)
+    if opts.data:
+        data = load_data_config(opts.data)
         data.images("val")
-        if args.epochs:
+        if opts.epochs:
             data.images("train")
-    calib = None
-    if args.int8:
-        from export.calibration import list_calibration_images
-
-        calib = list_calibration_images(args.calib, args.calib_images)
-    return {"out": out, "targets": targets, "data": data, "calib": calib, "cpu_forms": forms, "ladder": ladder}
+    calib = list_calibration_images(opts.calib, opts.calib_images) if opts.int8 else None
+    return {"data": data, "calib": calib}
 
 
 # --------------------------------------------------------------------------------------------------
@@ -311,7 +259,7 @@ def _losses(rows: list[dict]) -> list[tuple[str, float]]:
 _CANDIDATES = [("int8", "int8"), ("int8", "int8-float-out"), ("fp32", "int8-float-out"), ("fp32", "fp32")]
 
 
-def _choose_precision(args, stages: "_Stages", make, work: Path, input_format: str, names, ref_map50, exact: bool = True):
+def _choose_precision(opts, stages: "_Stages", make, work: Path, input_format: str, names, ref_map50, exact: bool = True):
     """The INT8 precision (first conv, Detect convs): as given, or with ``auto`` and ``--data`` the
     fastest candidate whose cpu-graph (U8S8) mAP50 is within ``--int8-tolerance`` points of the FP32
     graph's; ``exact`` False (U8S8 may saturate on this CPU): evaluated as the Q/DQ reference.
@@ -319,7 +267,7 @@ def _choose_precision(args, stages: "_Stages", make, work: Path, input_format: s
     from export import quantize as qz
     from export.onnx_export import save_onnx
 
-    fc, det = args.int8_first_conv, args.int8_detect
+    fc, det = opts.int8_first_conv, opts.int8_detect
     cands = [c for c in _CANDIDATES if fc in ("auto", c[0]) and det in ("auto", c[1])]
     if not cands:  # e.g. --int8-detect int8 --int8-first-conv fp32
         cands = [(fc, det)]
@@ -333,15 +281,15 @@ def _choose_precision(args, stages: "_Stages", make, work: Path, input_format: s
         g = make("cpu", prec)
         path = work / "candidate.onnx"
         save_onnx(g, path)
-        ev = stages.eval_graph(path, input_format, args.channels, names, optimization="all" if exact else "disable")
+        ev = stages.eval_graph(path, input_format, opts.channels, names, optimization="all" if exact else "disable")
         row = {"first_conv": c[0], "detect": c[1], "map50": float(ev.map50), "map50_95": float(ev.map)}
         search.append(row)
         log.info("INT8 precision candidate: first conv %s, Detect %s: mAP50 %.4f (FP32 graph %.4f)", c[0], c[1], ev.map50, ref_map50)
         if best is None or row["map50"] > best[1]["map50"]:
             best = (prec, row, g)
-        if 100.0 * (ref_map50 - row["map50"]) <= args.int8_tolerance:
-            return prec, search, {"cpu": g} if "cpu" in _targets(args.targets) else {}
-    return best[0], search, {"cpu": best[2]} if "cpu" in _targets(args.targets) else {}
+        if 100.0 * (ref_map50 - row["map50"]) <= opts.int8_tolerance:
+            return prec, search, {"cpu": g} if "cpu" in opts.targets else {}
+    return best[0], search, {"cpu": best[2]} if "cpu" in opts.targets else {}
 
 
 def _accuracy(stages: "_Stages", row: dict) -> dict:
@@ -366,91 +314,81 @@ def _probe(path: Path):
     return sess.run(None, {name: x})[0]
 
 
-def _finetune(model, args, data, work: Path, tag: str, teacher=None):
+def _finetune(model, opts, data, work: Path, tag: str, teacher=None):
     from models.train import train
 
     for p in model.parameters():  # a model that came out of an EMA has requires_grad off
         p.requires_grad_(True)
     kw = {}
-    if args.lr0 is not None:
-        kw["lr0"] = args.lr0
+    if opts.lr0 is not None:
+        kw["lr0"] = opts.lr0
     if teacher is not None:
-        kw.update(teacher=teacher, distill_weight=args.distill_weight)
-    res = train(model, data, imgsz=tuple(args.imgsz), epochs=args.epochs, out=work / f"finetune-{tag}", batch=args.batch,
-                crop=tuple(args.crop) if args.crop else None, workers=args.workers, seed=args.seed,
-                final_eval=False, val_images=args.val_images, progress=True,
+        kw.update(teacher=teacher, distill_weight=opts.distill_weight)
+    res = train(model, data, imgsz=tuple(opts.imgsz), epochs=opts.epochs, out=work / f"finetune-{tag}", batch=opts.batch,
+                crop=tuple(opts.crop) if opts.crop else None, workers=opts.workers, seed=opts.seed,
+                final_eval=False, val_images=opts.val_images, progress=True,
                 provenance={"stage": f"edge-export recovery fine-tune after {tag}"}, **kw)
     return res.model
 
 
-def build(args) -> Path:
-    import models
-    from edge.bundle import sha256_file
-    from export import bundle as bw
-    from export import quantize as qz
-    from export import tensorrt as trt
-    from export.activation import swap_to_relu
-    from export.calibration import CalibrationReader, load_letterboxed
-    from export.lint import lint_model
-    from edge.bundle import file_entry
-    from edge.isa import exact_forms, form_isa, host_isa
-    from export.onnx_export import (attach_image_input, check_imgsz, export_fp32, full_check, metadata, save_onnx,
-                                    set_metadata, tool_version)
-    from export.prune import count_macs, count_params, prune_to_target
-    from export.report import cpu_name, render_report
-
+def build(weights, out, opts: BuildOptions | None = None, *, command: str | None = None) -> Path:
+    """Build the bundle of checkpoint ``weights`` into the new folder ``out`` (module doc); ``command``:
+    the command line to record in the provenance (the CLI's)."""
     t_start = time.time()
-    checked = check_args(args)
-    out: Path = checked["out"]
+    opts = opts or BuildOptions()
+    out = Path(out)
+    checked = check_inputs(out, opts)
     data = checked["data"]
-    model = models.load_model(args.weights, cfg=args.cfg, nc=args.nc)
-    imgsz = check_imgsz(model, args.imgsz)
+    if not Path(weights).is_file():
+        raise OptionError("{weights} " + str(weights) + ": no such file", "weights")
+    model = models.load_model(weights, cfg=opts.cfg, nc=opts.nc)
+    imgsz = check_imgsz(model, opts.imgsz)
     # the unpruned original teaches the recovery fine-tunes (its own copy: pruning works in place)
-    teacher = copy.deepcopy(model).eval() if args.epochs and args.distill else None
+    teacher = copy.deepcopy(model).eval() if opts.epochs and opts.distill else None
     if data is not None and data.nc != model.nc:
-        raise UserError(f"--data {args.data}: {data.nc} classes but the model has nc={model.nc}; give the model's dataset")
+        raise OptionError("{data} " + f"{opts.data}: {data.nc} classes but the model has nc={model.nc}; give the model's dataset", "data")
     if data is not None:
         model.names = list(data.names)
-    source_sha = sha256_file(args.weights)
+    source_sha = sha256_file(weights)
     original_act = model.act
 
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
     work = Path(tempfile.mkdtemp(prefix="edge-export-work-"))
-    stages = _Stages(imgsz, args.threads, args.latency_runs, data, args.val_images, args.workers, work, progress=True)
+    stages = _Stages(imgsz, opts.threads, opts.latency_runs, data, opts.val_images, opts.workers, work, progress=True)
     notes: list[str] = []
     try:
         stages.add_torch("original", model, checked=False)
         prune_info = None
-        if args.prune_size is not None or args.prune_macs is not None:
-            res = prune_to_target(model, size=args.prune_size, macs=args.prune_macs, round_to=args.round_to,
-                                  importance=args.importance)
+        if opts.prune_size is not None or opts.prune_macs is not None:
+            res = prune_to_target(model, size=opts.prune_size, macs=opts.prune_macs, round_to=opts.round_to,
+                                  importance=opts.importance)
             prune_info = res.as_dict()
             prune_info["channels"] = res.channels
             model = res.model
-            stages.add_torch("pruned", model, checked=not args.epochs and not args.relu)
+            stages.add_torch("pruned", model, checked=not opts.epochs and not opts.relu)
             if res.achieved - res.target > 0.02:
                 notes.append(f"pruning removed {res.achieved:.1%} of the {res.by} for a target of {res.target:.1%}: "
-                             f"with --round-to {args.round_to} the steps are coarse on this model")
-            if args.epochs:
-                model = _finetune(model, args, data, work, "pruning", teacher)
-                stages.add_torch("pruned + fine-tune", model, checked=not args.relu)
-            _check_drop(stages, args.max_drop)
+                             f"with round_to {opts.round_to} the steps are coarse on this model")
+            if opts.epochs:
+                model = _finetune(model, opts, data, work, "pruning", teacher)
+                stages.add_torch("pruned + fine-tune", model, checked=not opts.relu)
+            _check_drop(stages, opts.max_drop)
         n_swapped = 0
-        if args.relu:
+        if opts.relu:
             model, n_swapped = swap_to_relu(model)
-            stages.add_torch("ReLU", model, checked=not args.epochs)
-            if args.epochs:
-                model = _finetune(model, args, data, work, "relu", teacher)
+            stages.add_torch("ReLU", model, checked=not opts.epochs)
+            if opts.epochs:
+                model = _finetune(model, opts, data, work, "relu", teacher)
                 stages.add_torch("ReLU + fine-tune", model, checked=True)
-            _check_drop(stages, args.max_drop)
+            _check_drop(stages, opts.max_drop)
         model.eval()
         params, gmacs = count_params(model), count_macs(model, imgsz) / 1e9
         stages.act = str(model.act)
 
         # ---- the graphs, rung by rung (the main input size first) -------------------------------
-        input_format = "uint8_nhwc" if args.image_input else "float32_nchw"
-        rungs = [imgsz] + [check_imgsz(model, r) for r in checked["ladder"]]
-        cpu_forms = checked["cpu_forms"]
+        input_format = "uint8_nhwc" if opts.image_input else "float32_nchw"
+        rungs = [imgsz] + [check_imgsz(model, r) for r in opts.ladder]
+        cpu_forms = opts.cpu_forms
         exact_here = set(exact_forms(host_isa()))
         graphs: dict = {}
         files: dict[str, str] = {}
@@ -465,49 +403,49 @@ def build(args) -> Path:
             label = "" if ri == 0 else f" {size[0]}x{size[1]}"
             key, fname = bw.graph_key("reference", None, size, imgsz)
             fp32_path = tmp / fname
-            e = export_fp32(model, fp32_path, size, image_input=args.image_input, channels=args.channels, opset=args.opset)
+            e = export_fp32(model, fp32_path, size, image_input=opts.image_input, channels=opts.channels, opset=opts.opset)
             exp = exp or e  # the main rung's export (its core feeds the TensorRT cache and the report)
             core_path = work / f"core{bw.rung_suffix(size, imgsz)}.onnx"
             save_onnx(e["core"], core_path)
-            row = stages.add_graph("FP32 ONNX" + label, fp32_path, input_format, args.channels, model.names, params, gmacs,
+            row = stages.add_graph("FP32 ONNX" + label, fp32_path, input_format, opts.channels, model.names, params, gmacs,
                                    imgsz=size, checked=ri == 0)
             graphs[key] = bw.graph_entry(tmp, key, file=fname, target="reference", size=size, form="fp32",
-                                         input_format=input_format, channels=args.channels,
+                                         input_format=input_format, channels=opts.channels,
                                          **_accuracy(stages, row))
             if ri == 0:
-                _check_drop(stages, args.max_drop)
-            if not args.int8:
+                _check_drop(stages, opts.max_drop)
+            if not opts.int8:
                 continue
             frames, bad = load_letterboxed(checked["calib"], size)
             if ri == 0:
-                calib_info = {"source": str(args.calib), "images": int(len(frames)), "skipped": len(bad), "method": "MinMax",
+                calib_info = {"source": str(opts.calib), "images": int(len(frames)), "skipped": len(bad), "method": "MinMax",
                               "letterbox": "edge.letterbox (pad 114, linear)"}
-            reader = CalibrationReader(frames, input_format="float32_nchw", channels=args.channels)
+            reader = CalibrationReader(frames, input_format="float32_nchw", channels=opts.channels)
             cache = work / f"ranges{bw.rung_suffix(size, imgsz)}.json"
             op_types = qz.OP_TYPES if model.act == "relu" else qz.OP_TYPES_SILU
             log.info("calibrating on %d images at %dx%d (MinMax)", len(frames), size[0], size[1])
             qz.calibration_cache(core_path, reader, cache, op_types)
-            per_channel = not args.cpu_per_tensor
+            per_channel = not opts.cpu_per_tensor
 
             def make(target, prec, form="u8s8", core_path=core_path, cache=cache, op_types=op_types):
                 g = qz.quantize_core(core_path, None, target, cache, prec, op_types=op_types, per_channel_cpu=per_channel,
                                      form=form)
                 fold = target == "cpu" and form != "s8s8"
-                return attach_image_input(g, fold_first_q=fold) if args.image_input else g
+                return attach_image_input(g, fold_first_q=fold) if opts.image_input else g
 
             made = {}
             if ri == 0:
-                precision, search, made = _choose_precision(args, stages, make, work, input_format, model.names,
+                precision, search, made = _choose_precision(opts, stages, make, work, input_format, model.names,
                                                             ref_map50=row["map50"], exact=("u8s8" in exact_here))
                 int8_choice = {"first_conv": precision.first_conv, "detect": precision.detect, "search": search,
-                               "tolerance_points": args.int8_tolerance}
+                               "tolerance_points": opts.int8_tolerance}
                 if search:
                     notes.append("INT8 precision chosen by measurement (cpu graph mAP50 on the val split): " + "; ".join(
                         f"first conv {c['first_conv']}, Detect {c['detect']}: {c['map50']:.4f}" for c in search)
                         + f" -> first conv {precision.first_conv}, Detect {precision.detect}")
-            md = metadata(model, size, input_format, args.channels)
-            jobs = [("cpu", f) for f in cpu_forms] if "cpu" in checked["targets"] else []
-            if ri == 0 and "tensorrt" in checked["targets"]:
+            md = metadata(model, size, input_format, opts.channels)
+            jobs = [("cpu", f) for f in cpu_forms] if "cpu" in opts.targets else []
+            if ri == 0 and "tensorrt" in opts.targets:
                 jobs.append(("tensorrt", None))
             for target, form in jobs:
                 q = (made.get(target) if form in (None, "u8s8") else None) or make(target, precision, form or "u8s8")
@@ -518,31 +456,31 @@ def build(args) -> Path:
                 save_onnx(q, path)
                 full_check(path)
                 if target == "tensorrt":
-                    problems = lint_model(q, trt_version=args.trt_version)
+                    problems = lint_model(q, trt_version=opts.trt_version)
                     if problems:  # our own output must pass our own lint: a bug otherwise
                         raise AssertionError("the tensorrt graph fails lint: " + "; ".join(map(str, problems[:5])))
-                    lint_report = {"trt_version": args.trt_version, "violations": 0}
+                    lint_report = {"trt_version": opts.trt_version, "violations": 0}
                     engines.append({"name": "tensorrt", "onnx": path.name, "explicit": True, "int8": True})
                 exact = target == "tensorrt" or form in exact_here
                 stage = f"INT8 {target}" + ("" if form in (None, "u8s8") else f" {form}") + label
-                grow = stages.add_graph(stage, path, input_format, args.channels, model.names, params, gmacs,
+                grow = stages.add_graph(stage, path, input_format, opts.channels, model.names, params, gmacs,
                                         imgsz=size, checked=ri == 0, exact_here=exact)
                 graphs[gkey] = bw.graph_entry(
                     tmp, gkey, file=gname, target=target, size=size, form=form or "trt_s8s8",
-                    isa=form_isa(form) if form else None, input_format=input_format, channels=args.channels,
+                    isa=form_isa(form) if form else None, input_format=input_format, channels=opts.channels,
                     quantization=desc, fp32_layers=qz.fp32_layers(e["core"], precision), **_accuracy(stages, grow))
             if ri == 0:
-                _check_drop(stages, args.max_drop)
+                _check_drop(stages, opts.max_drop)
                 # TensorRT implicit-INT8 calibration cache for the FP32 graph, and onnxruntime's tables.
                 ranges = qz.trt_cache_ranges(qz.load_ranges(cache), e["core"], precision)
-                rename = {"images": "images_nchw"} if args.image_input else {}
-                trt.write_trt_cache(ranges, tmp / "tensorrt" / "fp32.calib", args.trt_version, rename=rename)
+                rename = {"images": "images_nchw"} if opts.image_input else {}
+                trt.write_trt_cache(ranges, tmp / "tensorrt" / "fp32.calib", opts.trt_version, rename=rename)
                 trt.write_ort_tables(cache, tmp / "tensorrt" / "ort")
                 files["tensorrt_calibration_cache"] = "tensorrt/fp32.calib"
                 for name in ("calibration.json", "calibration.flatbuffers", "calibration.cache"):
                     files[f"ort_{name.replace('.', '_')}"] = f"tensorrt/ort/{name}"
                 engines.append({"name": "reference", "onnx": "fp32.onnx", "explicit": False, "int8": True, "calib": "tensorrt/fp32.calib"})
-        if not args.int8:
+        if not opts.int8:
             engines.append({"name": "reference", "onnx": "fp32.onnx", "explicit": False, "int8": False})
         if len(rungs) > 1 or len(cpu_forms) > 1:
             shared = [g["file"] for g in graphs.values() if g["target"] != "tensorrt"]
@@ -557,10 +495,10 @@ def build(args) -> Path:
             files["weights"] = bw.WEIGHTS_FILE
             notes.append(f"weights shared by the {len(shared)} cpu/reference graphs: {info_w['tensors']} tensors in "
                          f"{bw.WEIGHTS_FILE}; {info_w['bytes_before'] / 1e6:.1f} MB -> {info_w['bytes_after'] / 1e6:.1f} MB")
-        trt.write_build_script(tmp / "tensorrt" / "build_engine.sh", engines, args.workspace_mib)
+        trt.write_build_script(tmp / "tensorrt" / "build_engine.sh", engines, opts.workspace_mib)
         files["tensorrt_build_script"] = "tensorrt/build_engine.sh"
 
-        if args.save_checkpoint:
+        if opts.save_checkpoint:
             models.save_checkpoint(model, tmp / "model.pt", provenance={"source_sha256": source_sha, "built_by": "edge-export build"})
             files["checkpoint"] = "model.pt"
 
@@ -574,31 +512,30 @@ def build(args) -> Path:
         info = {
             "title": f"{model.cfg.get('name', 'custom')} ({model.nc} classes) -> {out.name}",
             "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-            "tool_version": tool_version(), "source": str(args.weights), "source_sha256": source_sha,
-            "stages": stages.rows, "imgsz": imgsz, "threads": args.threads, "latency_runs": args.latency_runs,
+            "tool_version": tool_version(), "source": str(weights), "source_sha256": source_sha,
+            "stages": stages.rows, "imgsz": imgsz, "threads": opts.threads, "latency_runs": opts.latency_runs,
             "cpu": cpu_name(), "ort_version": onnxruntime.__version__,
-            "data": str(args.data) if args.data else None, "split": "val",
+            "data": str(opts.data) if opts.data else None, "split": "val",
             "losses": _losses(stages.rows),
-            "settings": _settings(args, prune_info, n_swapped, calib_info, checked["targets"], int8_choice),
+            "settings": _settings(opts, prune_info, n_swapped, calib_info, int8_choice),
             "graphs": graphs, "notes": notes + [f"onnxruntime vs torch (FP32): {exp['diff']}"],
         }
-        from calib.atomic import atomic_write_text
-
         atomic_write_text(tmp / "report.md", render_report(info))
         files["report"] = "report.md"
         provenance = {
-            "source": {"path": str(args.weights), "sha256": source_sha, "act": original_act},
-            "command": "edge-export build " + " ".join(sys.argv[2:] if len(sys.argv) > 2 else []),
-            "data": str(Path(args.data).resolve()) if args.data else None,
+            "source": {"path": str(weights), "sha256": source_sha, "act": original_act},
+            "command": command,
+            "options": opts.model_dump(mode="json"),
+            "data": str(Path(opts.data).resolve()) if opts.data else None,
             "pruning": prune_info,
-            "relu": {"swapped_modules": n_swapped} if args.relu else None,
-            "finetune": {"epochs": args.epochs, "batch": args.batch, "crop": args.crop, "lr0": args.lr0, "seed": args.seed,
-                         "distill": {"teacher": "the unpruned original (SiLU)", "weight": args.distill_weight} if teacher is not None else None}
-            if args.epochs else None,
+            "relu": {"swapped_modules": n_swapped} if opts.relu else None,
+            "finetune": {"epochs": opts.epochs, "batch": opts.batch, "crop": opts.crop, "lr0": opts.lr0, "seed": opts.seed,
+                         "distill": {"teacher": "the unpruned original (SiLU)", "weight": opts.distill_weight} if teacher is not None else None}
+            if opts.epochs else None,
             "calibration": calib_info,
             "int8_precision": int8_choice,
-            "export": {"exporter": "torchscript", "opset": args.opset, "onnx_vs_torch": exp["diff"], "image_input": args.image_input,
-                       "channels": args.channels},
+            "export": {"exporter": "torchscript", "opset": opts.opset, "onnx_vs_torch": exp["diff"], "image_input": opts.image_input,
+                       "channels": opts.channels},
             "lint": lint_report,
             "thresholds_from": thr_from if ev is not None else None,
             "map50": {r["stage"]: r["map50"] for r in stages.rows},
@@ -607,12 +544,8 @@ def build(args) -> Path:
         }
         bw.write(tmp, model=bw.model_info(model, params, gmacs), imgsz=imgsz, graphs=graphs, thresholds=thresholds,
                  files=files, provenance=_json_clean(provenance), stages=_json_clean(stages.rows), tool_version=tool_version(),
-                 selection={"max_drop_points": float(args.int8_tolerance)})
-        from edge.bundle import load_bundle
-
+                 selection={"max_drop_points": float(opts.int8_tolerance)})
         load_bundle(tmp, verify=True)  # what the robot will do
-        from calib.atomic import default_file_mode
-
         os.chmod(tmp, default_file_mode(executable=True))
         os.rename(tmp, out)
     except BaseException:
@@ -624,23 +557,25 @@ def build(args) -> Path:
     return out
 
 
-def _settings(args, prune_info, n_swapped, calib_info, targets, int8_choice=None) -> dict:
-    s = {"imgsz": f"{args.imgsz[0]}x{args.imgsz[1]}", "input": "uint8 NHWC (in-graph preprocessing)" if args.image_input else "float32 NCHW",
-         "channels": args.channels}
+def _settings(opts, prune_info, n_swapped, calib_info, int8_choice=None) -> dict:
+    targets = opts.targets
+    s = {"imgsz": f"{opts.imgsz[0]}x{opts.imgsz[1]}", "input": "uint8 NHWC (in-graph preprocessing)" if opts.image_input else "float32 NCHW",
+         "channels": opts.channels}
     if prune_info:
         s["pruning"] = (f"{prune_info['by']} target -{prune_info['target']:.1%}, achieved -{prune_info['achieved']:.2%} "
                         f"(uniform ratio {prune_info['ratio']:.4f}, importance {prune_info['importance']}, round_to {prune_info['round_to']})")
-    if args.ladder:
-        s["ladder"] = f"{args.imgsz[0]}x{args.imgsz[1]} (main), {args.ladder}: fp32 and cpu graphs at each; tensorrt at the main size"
-    if args.relu:
+    if opts.ladder:
+        rungs = ",".join(f"{w}x{h}" for w, h in opts.ladder)
+        s["ladder"] = f"{opts.imgsz[0]}x{opts.imgsz[1]} (main), {rungs}: fp32 and cpu graphs at each; tensorrt at the main size"
+    if opts.relu:
         s["activation"] = f"SiLU -> ReLU ({n_swapped} modules)"
-    if args.epochs:
-        s["fine-tune"] = (f"{args.epochs} epochs per recovery stage, batch {args.batch}" + (f", crops {args.crop[0]}x{args.crop[1]}" if args.crop else "")
-                          + (f", distilled from the original (weight {args.distill_weight:g})" if args.distill else ", no distillation"))
+    if opts.epochs:
+        s["fine-tune"] = (f"{opts.epochs} epochs per recovery stage, batch {opts.batch}" + (f", crops {opts.crop[0]}x{opts.crop[1]}" if opts.crop else "")
+                          + (f", distilled from the original (weight {opts.distill_weight:g})" if opts.distill else ", no distillation"))
     if calib_info:
         s["calibration"] = f"MinMax over {calib_info['images']} letterboxed images from {calib_info['source']}"
         s["INT8 targets"] = ", ".join(targets)
-        s["INT8 cpu forms"] = args.cpu_forms
+        s["INT8 cpu forms"] = ",".join(opts.cpu_forms)
         if int8_choice:
             how = "measured" if int8_choice["search"] else "given"
             s["INT8 precision"] = f"first conv {int8_choice['first_conv']}, Detect convs {int8_choice['detect']} ({how})"
@@ -648,11 +583,14 @@ def _settings(args, prune_info, n_swapped, calib_info, targets, int8_choice=None
 
 
 def _json_clean(obj):
-    from calib.atomic import json_safe
-
     return json_safe(obj)
 
 
 def run(args) -> int:
-    build(args)
+    """``edge-export build``: the flags are the options (export.options), errors spelled as flags."""
+    opts = options_from_args(args)
+    try:
+        build(args.weights, args.out, opts, command="edge-export build " + " ".join(sys.argv[2:]))
+    except OptionError as exc:
+        raise for_cli(exc) from None
     return 0

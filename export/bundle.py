@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import datetime
 import hashlib
-import os
 from pathlib import Path
 from typing import Any
 
@@ -77,7 +76,7 @@ def share_weights(root, files, weights_file: str = WEIGHTS_FILE, min_bytes: int 
     rewritten atomically; onnxruntime (and onnx.checker) read them with the file beside them."""
     import onnx
 
-    from calib.atomic import atomic_path
+    from earlap.atomic import atomic_path
 
     root = Path(root)
     protos = {f: onnx.load(str(root / f), load_external_data=True) for f in files}

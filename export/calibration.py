@@ -17,7 +17,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from calib.errors import UserError
+from earlap.errors import OptionError, UserError
 from edge.letterbox import letterbox
 
 log = logging.getLogger(__name__)
@@ -32,20 +32,21 @@ def list_calibration_images(source: str | os.PathLike, n: int | None = None) -> 
         try:
             files = sorted(p for p in src.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file())
         except OSError as exc:
-            raise UserError(f"--calib {src}: cannot read the folder ({exc.strerror}); check its permissions") from None
+            raise OptionError("{calib} {src}: cannot read the folder ({err}); check its permissions", "calib", src=src, err=exc.strerror) from None
         if not files:
-            raise UserError(f"--calib {src}: no images ({', '.join(IMAGE_SUFFIXES)}) in the folder; give a folder of calibration images or a data.yaml")
+            raise OptionError("{calib} {src}: no images ({suffixes}) in the folder; give a folder of calibration images or a data.yaml",
+                              "calib", src=src, suffixes=", ".join(IMAGE_SUFFIXES))
     elif src.is_file() and src.suffix.lower() in (".yaml", ".yml"):
         from models.data import load_data_config
 
         files = list(load_data_config(src).images("train"))
     elif src.exists():
-        raise UserError(f"--calib {src}: neither a folder of images nor a data.yaml")
+        raise OptionError("{calib} {src}: neither a folder of images nor a data.yaml", "calib", src=src)
     else:
-        raise UserError(f"--calib {src}: does not exist; give a folder of calibration images or a data.yaml")
+        raise OptionError("{calib} {src}: does not exist; give a folder of calibration images or a data.yaml", "calib", src=src)
     if n is not None:
         if n < 1:
-            raise UserError(f"--calib-images {n}: must be at least 1")
+            raise OptionError("{calib_images} {n}: must be at least 1", "calib_images", n=n)
         if n < len(files):
             idx = np.linspace(0, len(files) - 1, n).round().astype(int)
             files = [files[i] for i in np.unique(idx)]

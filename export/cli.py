@@ -1,6 +1,6 @@
 """``edge-export``: prune, swap activations, fine-tune, quantize, export and verify a bundle."""
 
-from calib._cli import dispatch
+from earlap.cli import dispatch
 
 COMMANDS = {
     "build": ("export.build", "build a deployment bundle from a checkpoint"),

@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from calib.errors import UserError
+from earlap.errors import UserError
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

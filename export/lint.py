@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from calib.errors import UserError
+from earlap.errors import OptionError, UserError
 from export import trt_ops
 
 WEIGHT_OPS = {"Conv": 0, "ConvTranspose": 1, "Gemm": 0, "MatMul": 1}  # op -> per-channel axis of its weight
@@ -152,9 +152,9 @@ def lint_model(model, trt_version: str = "8.5", weights: str = "per-channel") ->
     from onnx import TensorProto as T
 
     if trt_version not in trt_ops.RULESETS:
-        raise UserError(f"--trt-version {trt_version!r} is unknown; use one of {', '.join(TRT_VERSIONS)}")
+        raise OptionError("{trt_version} {v!r} is unknown; use one of {known}", "trt_version", v=trt_version, known=", ".join(TRT_VERSIONS))
     if weights not in ("per-channel", "per-tensor", "any"):
-        raise UserError(f"--weights {weights!r} is unknown; use per-channel, per-tensor or any")
+        raise OptionError("{weights} {v!r} is unknown; use per-channel, per-tensor or any", "weights", v=weights)
     rules = trt_ops.RULESETS[trt_version]
     label = rules["label"]
     ops = rules["ops"]

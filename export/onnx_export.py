@@ -30,7 +30,7 @@ import warnings
 
 import numpy as np
 
-from calib.errors import UserError
+from earlap.errors import OptionError, UserError
 
 INPUT_NAME = "images"
 OUTPUT_NAME = "output"
@@ -51,10 +51,11 @@ def check_imgsz(model, imgsz) -> tuple[int, int]:
     try:
         w, h = (int(v) for v in imgsz)
     except (TypeError, ValueError):
-        raise UserError(f"--imgsz {imgsz!r}: give two integers W H, e.g. --imgsz 1280 768") from None
+        raise OptionError("{imgsz} {v!r}: give two integers W H, e.g. {imgsz} 1280 768", "imgsz", v=imgsz) from None
     smax = int(max(float(s) for s in model.stride))
     if w <= 0 or h <= 0 or w % smax or h % smax:
-        raise UserError(f"--imgsz {w} {h}: both must be positive multiples of the model's largest stride {smax} (e.g. {max(smax, w // smax * smax)} {max(smax, h // smax * smax)})")
+        raise OptionError("{imgsz} {w} {h}: both must be positive multiples of the model's largest stride {smax} (e.g. {ew} {eh})",
+                          "imgsz", w=w, h=h, smax=smax, ew=max(smax, w // smax * smax), eh=max(smax, h // smax * smax))
     return w, h
 
 
@@ -124,16 +125,19 @@ def read_metadata(onnx_model) -> dict[str, str]:
     return {p.key: p.value for p in onnx_model.metadata_props}
 
 
-def export_core(model, imgsz, opset: int = DEFAULT_OPSET, exporter: str = "torchscript"):
+def export_core(model, imgsz, opset: int = DEFAULT_OPSET, exporter: str = "torchscript", batch: int = 1):
     """Export a prepared model (see :func:`prepare_for_export`) to an in-memory ``onnx.ModelProto``.
 
-    Float32 NCHW input ``images`` (1, 3, H, W), output ``output`` (1, N, 5+nc).
+    Float32 NCHW input ``images`` (batch, 3, H, W), output ``output`` (batch, N, 5+nc); the batch
+    is static (what TensorRT's lint and the CPU kernels want).
     """
     import onnx
     import torch
 
+    if not isinstance(batch, int) or batch < 1:
+        raise ValueError(f"batch must be an integer >= 1, got {batch!r}")
     w, h = imgsz
-    x = torch.zeros(1, 3, h, w)
+    x = torch.zeros(batch, 3, h, w)
     if exporter == "torchscript":
         buf = io.BytesIO()
         with warnings.catch_warnings():
@@ -167,13 +171,13 @@ def simplify(proto):
     import onnx
     import onnxruntime as ort
 
+    from edge.backends.ort import session_options
+
     with tempfile.TemporaryDirectory() as td:
         src, dst = os.path.join(td, "in.onnx"), os.path.join(td, "out.onnx")
         onnx.save(proto, src)
-        so = ort.SessionOptions()
-        so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_BASIC
+        so = session_options(1, optimization="basic")
         so.optimized_model_filepath = dst
-        so.log_severity_level = 3
         ort.InferenceSession(src, so, providers=["CPUExecutionProvider"])
         out = onnx.load(dst)
     used = {n.domain or "" for n in out.graph.node}
@@ -269,7 +273,7 @@ def save_onnx(proto, path: str | os.PathLike) -> None:
     """Write atomically (temp file in the same folder, then rename)."""
     import onnx
 
-    from calib.atomic import atomic_path
+    from earlap.atomic import atomic_path
 
     with atomic_path(path, suffix=".onnx") as tmp:
         onnx.save(proto, str(tmp))

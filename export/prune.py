@@ -22,7 +22,7 @@ import functools
 import logging
 from dataclasses import dataclass
 
-from calib.errors import UserError
+from earlap.errors import OptionError
 
 log = logging.getLogger(__name__)
 
@@ -126,7 +126,7 @@ def _importance(name: str):
         return tp.importance.MagnitudeImportance(p=2)
     if name == "bn":
         return tp.importance.BNScaleImportance()
-    raise UserError(f"--importance {name!r}: use l2 (weight magnitude) or bn (BatchNorm scale)")
+    raise OptionError("{importance} {v!r}: use l2 (weight magnitude) or bn (BatchNorm scale)", "importance", v=name)
 
 
 def prune_once(model, ratio: float, round_to: int = 32, importance: str = "l2"):
@@ -172,13 +172,14 @@ def prune_to_target(model, size: float | None = None, macs: float | None = None,
     from tqdm import tqdm
 
     if (size is None) == (macs is None):
-        raise UserError("give exactly one of --prune-size and --prune-macs")
+        raise OptionError("give exactly one of {prune_size} and {prune_macs}", "prune_size", "prune_macs")
     target = float(size if size is not None else macs)
     by = "params" if size is not None else "macs"
     if not 0.0 < target < 1.0:
-        raise UserError(f"--prune-{'size' if by == 'params' else 'macs'} {target}: must be in (0, 1), a fraction to remove")
+        name = "prune_size" if by == "params" else "prune_macs"
+        raise OptionError("{%s} {v}: must be in (0, 1), a fraction to remove" % name, name, v=target)
     if round_to < 1:
-        raise UserError(f"--round-to {round_to}: must be >= 1")
+        raise OptionError("{round_to} {v}: must be >= 1", "round_to", v=round_to)
     p0 = count_params(model)
     m0 = count_macs(model, SEARCH_SIZE)
 
@@ -213,7 +214,8 @@ def prune_to_target(model, size: float | None = None, macs: float | None = None,
             trial(r)
             if hi is None:
                 if r >= 0.9:
-                    raise UserError(f"pruning cannot remove {target:.1%} of the {by} with --round-to {round_to}; lower the target")
+                    raise OptionError("pruning cannot remove {t} of the {by} with {round_to} {v}; lower the target", "round_to",
+                                      t=f"{target:.1%}", by=by, v=round_to)
                 r = min(0.9, r * 1.6)
         while n_iter < max_iter and hi - lo >= 2e-3 and best[1] - target >= 0.002:
             trial(0.5 * (lo + hi))

@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from calib.errors import UserError
+from earlap.errors import UserError
 
 VARIANTS = ("fp32-silu", "fp32-relu", "cpu-relu", "cpu-pruned", "cpu-pruned-img", "cpu-pruned-pt", "cpu-pruned-img-pt",
             "cpu-pruned-img-d8", "trt-pruned")
@@ -162,7 +162,7 @@ def table(res: dict, pre_ms: float, base: str, meta: dict) -> str:
         e2e = r["median_ms"] + (pre_ms if r["float_input"] else 0.0)
         rows.append(f"| {name} | {r['median_ms']:.1f} | {r['min_ms']:.1f} | {b / r['median_ms']:.2f}x | {e2e:.1f} | {b_e2e / e2e:.2f}x |")
     rows += ["", f"Host conversion of a letterboxed uint8 frame to float NCHW (numpy): {pre_ms:.1f} ms (paid by float-input graphs).",
-             f"CPU time per run (all threads, the load-independent cost): " +
+             "CPU time per run (all threads, the load-independent cost): " +
              ", ".join(f"{k} {v['cpu_ms']:.0f} ms ({res[base]['cpu_ms'] / v['cpu_ms']:.2f}x)" for k, v in res.items()) + "."]
     if "pruned" in meta:
         pr = meta["pruned"]
@@ -202,7 +202,7 @@ def run(args) -> int:
         text = table(res, pre, names[0], meta)
         print(text)
         if args.out:
-            from calib.atomic import atomic_write_text
+            from earlap.atomic import atomic_write_text
 
             atomic_write_text(Path(args.out), text)
     finally:

@@ -23,8 +23,8 @@ import shlex
 import struct
 from pathlib import Path
 
-from calib.errors import UserError
-from calib.atomic import atomic_write_bytes, atomic_write_text, default_file_mode
+from earlap.errors import UserError
+from earlap.atomic import atomic_write_bytes, atomic_write_text, default_file_mode
 
 # TensorRT's calibration cache header names the version and the calibrator; trtexec's --calib uses
 # an EntropyCalibrator2, so that is the algorithm the header must name for trtexec to read it.

@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from calib.errors import UserError
+from earlap.errors import UserError
 
 #: the gates of a graph's detections against its fp32 graph's
 MIN_RECALL = 0.9

@@ -7,7 +7,7 @@ also under the ``yolov5.`` prefix of the PyPI packaging) and torch's ``nn`` modu
 stand-ins that only record their pickled state; tensors are rebuilt from the archive's storage
 records by our own code; plain containers and numpy arrays are allowed. Any other global
 (``os.system``, ``builtins.eval``, ``subprocess.Popen``, ...) stops the load with a one-line
-:class:`~calib.errors.UserError` naming it, before anything it refers to can be called.
+:class:`~earlap.errors.UserError` naming it, before anything it refers to can be called.
 
 A model is then rebuilt from the configuration (ours, or upstream's ``model.yaml`` converted by
 :func:`models.config.from_upstream_yaml`) and the tensors, loaded with ``strict=True``, in FP32.
@@ -30,8 +30,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from calib.atomic import atomic_open, atomic_write_text  # noqa: F401 (atomic_write_text: re-exported)
-from calib.errors import UserError
+from earlap.atomic import atomic_open, atomic_write_text  # noqa: F401 (atomic_write_text: re-exported)
+from earlap.errors import UserError
 from models import config as cfgmod
 from models.yolo import DetectionModel
 
@@ -615,7 +615,7 @@ def _actual_act(model: DetectionModel, path) -> str:
 
 
 def atomic_torch_save(obj, path) -> None:
-    """``torch.save`` through :func:`calib.atomic.atomic_open`: nothing half-written on failure."""
+    """``torch.save`` through :func:`earlap.atomic.atomic_open`: nothing half-written on failure."""
     path = pathlib.Path(path)
     if not path.parent.exists():
         raise UserError(f"checkpoint {path}: folder {path.parent} does not exist; create it first")

@@ -1,6 +1,6 @@
 """``edge-models``: synthetic data, training, evaluation and model info."""
 
-from calib._cli import dispatch
+from earlap.cli import dispatch
 
 COMMANDS = {
     "synth": ("models.synth", "render a synthetic SubT artifact dataset in YOLO format"),

@@ -27,7 +27,7 @@ from typing import Any
 
 import yaml
 
-from calib.errors import UserError
+from earlap.errors import UserError
 
 FORMAT = "earlap.yolov5/1"
 CFG_DIR = pathlib.Path(__file__).resolve().parent / "cfg"

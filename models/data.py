@@ -12,7 +12,7 @@ A dataset is described by a ``data.yaml``::
 Labels mirror images: ``.../images/<split>/x.jpg`` has ``.../labels/<split>/x.txt`` with one
 ``cls cx cy w h`` line per object, normalized to [0, 1]. A missing label file means an image
 without objects. Every line is validated when the dataset is opened (before any training
-starts); a bad one is a :class:`~calib.errors.UserError` naming ``file:line``.
+starts); a bad one is a :class:`~earlap.errors.UserError` naming ``file:line``.
 
 Images are letterboxed with :func:`edge.letterbox.letterbox`, the same geometry the robot uses,
 so a box means the same thing in training, calibration and on the robot.
@@ -33,7 +33,7 @@ import cv2
 import numpy as np
 import yaml
 
-from calib.errors import UserError
+from earlap.errors import UserError
 from edge.letterbox import Letterbox, letterbox, letterbox_geometry
 from models import augment as aug
 

@@ -15,7 +15,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from calib.errors import UserError
+from earlap.errors import UserError
 
 log = logging.getLogger(__name__)
 

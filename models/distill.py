@@ -22,7 +22,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from calib.errors import UserError
+from earlap.errors import UserError
 from models.loss import DetectionLoss, level_balance
 
 

@@ -28,7 +28,7 @@ import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
-from calib.errors import UserError
+from earlap.errors import UserError
 
 log = logging.getLogger(__name__)
 

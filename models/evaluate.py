@@ -29,8 +29,8 @@ from typing import Callable
 
 import numpy as np
 
-from calib.atomic import atomic_write_text  # noqa: F401 (re-exported for train)
-from calib.errors import UserError
+from earlap.atomic import atomic_write_text  # noqa: F401 (re-exported for train)
+from earlap.errors import UserError
 from models import metrics as mt
 from models.data import DataConfig, YoloDataset, BatchLoader, load_data_config
 from edge.postprocess import postprocess
@@ -54,7 +54,7 @@ def file_sha256(path: str | os.PathLike) -> str:
     return h.hexdigest()
 
 
-from calib.atomic import json_safe as _json_safe  # noqa: E402  (one implementation: strict JSON)
+from earlap.atomic import json_safe as _json_safe  # noqa: E402  (one implementation: strict JSON)
 
 
 # ---------------------------------------------------------------------------------------------

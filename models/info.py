@@ -16,7 +16,7 @@ import json
 import torch
 from torch import nn
 
-from calib.errors import UserError
+from earlap.errors import UserError
 
 
 @dataclasses.dataclass

@@ -16,7 +16,7 @@ import os
 from pathlib import Path
 
 import calib
-from calib.errors import UserError
+from earlap.errors import UserError
 
 DEFAULT_RIG = Path(calib.__file__).resolve().parent / "rigs" / "d455x5.yaml"
 MAX_IMAGES = 10_000_000

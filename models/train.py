@@ -36,7 +36,7 @@ from pathlib import Path
 
 import yaml
 
-from calib.errors import UserError
+from earlap.errors import UserError
 from models.augment import AugmentConfig
 from models.data import BatchLoader, DataConfig, YoloDataset, load_data_config
 from models.distributed import AMP_MODES

@@ -17,7 +17,7 @@ import math
 import torch
 from torch import nn
 
-from calib.errors import UserError
+from earlap.errors import UserError
 from models import common
 from models import config as cfgmod
 

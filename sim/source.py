@@ -57,7 +57,7 @@ import cv2
 import numba
 import numpy as np
 
-from calib.errors import UserError
+from earlap.errors import UserError
 from edge.sources.base import CameraFrame, GroundTruth, Pacer, Pose, Scan, SourceLoader, SourceRunner, Stream, StreamInfo
 from edge.sources.synthetic import FaultConfig, SyntheticConfig
 

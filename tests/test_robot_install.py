@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 import venv
@@ -29,8 +30,13 @@ pytestmark = pytest.mark.slow
 def robot(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("robot")
     wheels = tmp / "wheels"
-    subprocess.run([sys.executable, "-m", "pip", "wheel", "--quiet", "--no-deps", "--no-build-isolation", str(ROOT),
-                    "-w", str(wheels)], check=True, cwd=tmp)
+    build_dir_was_there = (ROOT / "build").exists()
+    try:
+        subprocess.run([sys.executable, "-m", "pip", "wheel", "--quiet", "--no-deps", "--no-build-isolation", str(ROOT),
+                        "-w", str(wheels)], check=True, cwd=tmp)
+    finally:
+        if not build_dir_was_there:  # setuptools builds in the source tree: leave it as it was
+            shutil.rmtree(ROOT / "build", ignore_errors=True)
     (wheel,) = wheels.glob("earlap_edge-*.whl")
     env_dir = tmp / "venv"
     venv.EnvBuilder(with_pip=True, clear=True).create(env_dir)
@@ -61,8 +67,8 @@ def test_the_wheel_carries_no_simulator_and_requires_no_torch(robot):
 def test_the_runtime_imports_nothing_of_the_workstation(robot):
     code = (
         "import importlib, pkgutil, sys\n"
-        "import calib, edge\n"
-        "for pkg in (edge, calib):\n"
+        "import calib, earlap, edge\n"
+        "for pkg in (earlap, edge, calib):\n"
         "    for m in pkgutil.walk_packages(pkg.__path__, pkg.__name__ + '.'):\n"
         "        importlib.import_module(m.name)\n"
         f"bad = sorted(n for n in sys.modules if n.split('.')[0] in {WORKSTATION!r})\n"

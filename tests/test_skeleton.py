@@ -8,8 +8,9 @@ import sys
 import pytest
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-# The layers: calib <- edge <- sim <- models <- export <- bench (each imports only what is left of it).
+# The layers: earlap <- calib <- edge <- sim <- models <- export <- bench (each imports only what is left of it).
 FORBIDDEN = {
+    "earlap": {"calib", "edge", "sim", "models", "export", "bench", "torch", "torch_pruning", "torchvision"},
     "calib": {"edge", "sim", "models", "export", "bench", "torch", "torch_pruning", "torchvision"},
     "edge": {"sim", "models", "export", "bench", "torch", "torch_pruning", "torchvision"},
     "sim": {"models", "export", "bench", "torch", "torch_pruning", "torchvision"},
@@ -45,8 +46,8 @@ def test_runtime_imports_without_torch():
         "        if name.split('.')[0] in ('torch', 'torch_pruning', 'models', 'export', 'bench', 'sim'):\n"
         "            raise ImportError('blocked ' + name)\n"
         "sys.meta_path.insert(0, Block())\n"
-        "import edge, calib\n"
-        "for pkg in (edge, calib):\n"
+        "import earlap, edge, calib\n"
+        "for pkg in (earlap, edge, calib):\n"
         "    for m in pkgutil.walk_packages(pkg.__path__, pkg.__name__ + '.'):\n"
         "        importlib.import_module(m.name)\n"
     )

@@ -16,7 +16,7 @@ import sys
 
 import numpy as np
 
-from calib.errors import UserError
+from earlap.errors import UserError
 from calib.io import load_rig
 from calib.rig import Rig, transform_points
 

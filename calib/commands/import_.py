@@ -17,7 +17,7 @@ import pathlib
 
 import numpy as np
 
-from calib.errors import UserError
+from earlap.errors import UserError
 from calib.io import load_rig, placeholder_T_base_camera, read_kalibr_camchain, read_ros_camera_info, save_rig
 from calib.rig import NAME_RE, Camera, Rig, invert_transform
 

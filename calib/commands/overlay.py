@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from calib.errors import UserError
+from earlap.errors import UserError
 from calib.io import atomic_write_bytes, load_rig, read_scan
 from calib.rig import Rig, transform_points
 

@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from calib.errors import UserError
+from earlap.errors import UserError
 from edge.backends.base import Loader, Runner, TensorSpec
 
 log = logging.getLogger(__name__)

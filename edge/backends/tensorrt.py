@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from calib.errors import UserError
+from earlap.errors import UserError
 from edge.backends.base import Loader, Runner, TensorSpec
 
 

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -39,7 +38,7 @@ def camera_names(cfg, rig) -> list[str]:
 
 def run(args) -> int:
     from calib import load_rig
-    from calib.errors import UserError
+    from earlap.errors import UserError
     from edge.commands.run import load
     from edge.config import resolve_path
     from edge.bundle import load_bundle

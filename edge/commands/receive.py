@@ -13,7 +13,7 @@ import logging
 import signal
 import threading
 
-from calib.errors import UserError
+from earlap.errors import UserError
 
 log = logging.getLogger("edge.receive")
 

@@ -44,7 +44,7 @@ def load(args):
         update["logging"] = cfg.logging.model_copy(update={"format": args.log_format})
     if getattr(args, "metrics_port", None) is not None:
         if not 0 <= args.metrics_port <= 65535:
-            from calib.errors import UserError
+            from earlap.errors import UserError
 
             raise UserError(f"--metrics-port {args.metrics_port}: must be 0..65535")
         update["metrics"] = cfg.metrics.model_copy(update={"port": args.metrics_port})

@@ -42,7 +42,7 @@ def synthetic_source():
     try:
         from sim.source import SyntheticSource
     except ImportError as exc:
-        from calib.errors import UserError
+        from earlap.errors import UserError
 
         raise UserError(f"sources: kind synthetic needs the simulator, which is not installed here ({exc}); "
                         "install it with `pip install ./sim` from the repository (make demo does), or use a "

@@ -30,7 +30,7 @@ import cv2
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from calib.errors import UserError
+from earlap.errors import UserError
 from edge.sources.base import CameraFrame, Pacer, Pose, Scan, SourceLoader, SourceRunner, Stream, StreamInfo
 
 log = logging.getLogger(__name__)

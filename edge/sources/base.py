@@ -3,7 +3,7 @@
 A *loader* holds a source's configuration and, when called, opens it: files, devices, bags,
 the synthetic cache. Everything a user can get wrong (a missing file, a device that does not
 open, a topic that is not in the bag, a camera the rig does not have) fails here, as one
-:class:`calib.errors.UserError` line, before anything starts. The *runner* it returns holds one
+:class:`earlap.errors.UserError` line, before anything starts. The *runner* it returns holds one
 :class:`Stream` per sensor; ``stream.read()`` is a blocking iterator of timestamped values:
 
 * :class:`CameraFrame`: one image (BGR, RGB, gray, NV12 planes, YUYV/UYVY) with its sensor stamp;
@@ -30,6 +30,8 @@ from typing import Any
 import cv2
 import numpy as np
 
+from edge.types import FrameError
+
 __all__ = [
     "FORMATS",
     "STREAM_KINDS",
@@ -48,14 +50,6 @@ __all__ = [
 STREAM_KINDS = ("camera", "lidar", "odometry")
 #: image layouts a CameraFrame may carry
 FORMATS = ("bgr", "rgb", "gray", "bgra", "rgba", "nv12", "yuyv", "uyvy")
-
-
-class BadCameraFrame(ValueError):
-    """A frame whose buffer does not match its format; ``reason`` is a counter key."""
-
-    def __init__(self, message: str, reason: str):
-        super().__init__(message)
-        self.reason = reason
 
 
 @dataclass(eq=False)
@@ -113,31 +107,31 @@ class CameraFrame:
 
 
 def check_frame(f: CameraFrame) -> None:
-    """Raise :class:`BadCameraFrame` if the buffer does not match the format (cheap: shapes only)."""
+    """Raise :class:`FrameError` if the buffer does not match the format (cheap: shapes only)."""
     img = f.image
     if img is None:
-        raise BadCameraFrame("no image (None)", "none")
+        raise FrameError("no image (None)", "none")
     if not isinstance(img, np.ndarray):
-        raise BadCameraFrame(f"image is a {type(img).__name__}, expected a numpy array", "type")
+        raise FrameError(f"image is a {type(img).__name__}, expected a numpy array", "type")
     if img.dtype != np.uint8:
-        raise BadCameraFrame(f"image dtype {img.dtype}, expected uint8", "dtype")
+        raise FrameError(f"image dtype {img.dtype}, expected uint8", "dtype")
     if f.fmt not in FORMATS:
-        raise BadCameraFrame(f"unknown format {f.fmt!r}", "format")
+        raise FrameError(f"unknown format {f.fmt!r}", "format")
     want = {"bgr": 3, "rgb": 3, "bgra": 4, "rgba": 4, "yuyv": 2, "uyvy": 2}.get(f.fmt)
     if want is None:  # gray, nv12: 2-D
         if img.ndim != 2:
-            raise BadCameraFrame(f"{f.fmt} image must be 2-D, got shape {img.shape}", "shape")
+            raise FrameError(f"{f.fmt} image must be 2-D, got shape {img.shape}", "shape")
     elif img.ndim != 3 or img.shape[2] != want:
-        raise BadCameraFrame(f"{f.fmt} image must be (H, W, {want}), got shape {img.shape}", "shape")
+        raise FrameError(f"{f.fmt} image must be (H, W, {want}), got shape {img.shape}", "shape")
     h, w = img.shape[:2]
     if h < 8 or w < 8:
-        raise BadCameraFrame(f"image {w}x{h} is too small", "size")
+        raise FrameError(f"image {w}x{h} is too small", "size")
     if f.fmt == "nv12":
         c = f.chroma
         if not isinstance(c, np.ndarray) or c.dtype != np.uint8 or c.shape != (h // 2, w // 2, 2) or h % 2 or w % 2:
-            raise BadCameraFrame(f"nv12 chroma must be ({h // 2}, {w // 2}, 2) uint8", "chroma")
+            raise FrameError(f"nv12 chroma must be ({h // 2}, {w // 2}, 2) uint8", "chroma")
     if not (isinstance(f.stamp, (int, float, np.floating)) and math.isfinite(float(f.stamp))):
-        raise BadCameraFrame(f"stamp {f.stamp!r} is not a finite number", "stamp")
+        raise FrameError(f"stamp {f.stamp!r} is not a finite number", "stamp")
 
 
 @dataclass(eq=False)

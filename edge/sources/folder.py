@@ -26,7 +26,7 @@ import cv2
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from calib.errors import UserError
+from earlap.errors import UserError
 from edge.sources.base import CameraFrame, Pacer, SourceLoader, SourceRunner, Stream, StreamInfo
 
 __all__ = ["FolderConfig", "FolderSource", "read_timestamps", "stamp_from_name"]

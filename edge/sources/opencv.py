@@ -20,7 +20,7 @@ from typing import Literal
 import cv2
 from pydantic import BaseModel, ConfigDict, Field
 
-from calib.errors import UserError
+from earlap.errors import UserError
 from edge.sources.base import CameraFrame, Pacer, SourceLoader, SourceRunner, Stream, StreamInfo
 
 log = logging.getLogger(__name__)

@@ -6,7 +6,7 @@ from pathlib import Path
 import pytest
 
 from bench.blocks import demo_block, ladder_block, markers, readme_blocks, replace_named_block
-from calib.errors import UserError
+from earlap.errors import UserError
 
 ROOT = Path(__file__).resolve().parents[2]
 

@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 
 from bench.e2e import feasibility_rows, largest_feasible, max_rate_hz, rate_and_gap_series
 from bench.report import feasibility_table
-from edge.scheduler import LatencyStats, RateConfig
+from edge.feasibility import LatencyStats, RateConfig
 
 # the daemon's defaults: 5 Hz, headroom 6 %, margin 10 %, overhead 1 ms
 T = 1.0 / (5.0 * 1.06)

@@ -263,7 +263,7 @@ def test_feasibility_and_e2e_run_the_form_the_detector_would():
 
 def test_jitter_variants_parse_and_refuse():
     from bench.jitter import parse_variants, table
-    from calib.errors import UserError
+    from earlap.errors import UserError
 
     assert parse_variants("inline:0.02, process:0.06") == [("inline", 0.02), ("process", 0.06)]
     for bad in ("gpu:0.02", "process:x", "process:0.9", ""):

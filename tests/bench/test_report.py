@@ -11,7 +11,7 @@ import pytest
 from bench import report
 from bench.machine import machine_id, machine_info, parse_cpuinfo, parse_meminfo
 from bench.stages import BuiltGraph, stage_rows
-from calib.errors import UserError
+from earlap.errors import UserError
 
 # ---------------------------------------------------------------------------------------------- tables
 

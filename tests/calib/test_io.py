@@ -7,7 +7,8 @@ import textwrap
 import numpy as np
 import pytest
 
-from calib import UserError, load_rig, read_scan, save_rig
+from calib import load_rig, read_scan, save_rig
+from earlap.errors import UserError
 from calib.io import parse_rig, read_kalibr_camchain, read_ros_camera_info, rig_to_yaml
 from calib.rig import R_BASE_OPTICAL_FORWARD, invert_transform, rpy_deg_to_matrix
 
@@ -442,10 +443,10 @@ def test_read_scan_bad_npy_shape_and_missing(tmp_path):
 
 
 def test_atomic_writes_leave_old_or_new_never_half(tmp_path):
-    """calib.atomic: the one atomic-write implementation of the project."""
+    """earlap.atomic: the one atomic-write implementation of the project."""
     import os
 
-    from calib.atomic import atomic_open, atomic_path, atomic_write_text
+    from earlap.atomic import atomic_open, atomic_path, atomic_write_text
 
     target = tmp_path / "f.txt"
     atomic_write_text(target, "old\n")
@@ -472,7 +473,7 @@ def test_json_is_written_strict(tmp_path):
     import json
     import math
 
-    from calib.atomic import atomic_write_json, json_safe
+    from earlap.atomic import atomic_write_json, json_safe
 
     data = {"a": math.nan, "b": [1.0, math.inf, -math.inf], "c": np.float32(0.5), "d": np.arange(3), 4: (np.int64(2),),
             "e": tmp_path, "f": True, "g": None}

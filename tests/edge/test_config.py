@@ -8,7 +8,7 @@ import pytest
 import yaml
 from pydantic import BaseModel
 
-from calib.errors import UserError
+from earlap.errors import UserError
 from edge.config import DaemonConfig, demo_config_path, example_config_path, load_config, parse_config, resolve_path
 from edge.sources.synthetic import SyntheticConfig
 

@@ -24,7 +24,7 @@ import numpy as np
 import pytest
 import yaml
 
-from calib.errors import UserError
+from earlap.errors import UserError
 from edge.config import load_config
 from edge.daemon import Daemon
 from edge.intake import ScanBuffer

@@ -17,7 +17,7 @@ import onnx
 import pytest
 from onnx import TensorProto, helper, numpy_helper
 
-from calib.errors import UserError
+from earlap.errors import UserError
 from edge.backends.ort import TensorRTOptions, resolve_providers, session_options
 from edge.bundle import file_entry, write_bundle_json
 from edge.detector import Detector, expected_anchor_count

@@ -11,7 +11,7 @@ import time
 
 import pytest
 
-from calib.errors import UserError
+from earlap.errors import UserError
 from edge.comms import Report, ReportImage
 from edge.outbox import OUTBOX_VERSION, Outbox
 

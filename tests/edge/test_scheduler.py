@@ -13,14 +13,8 @@ import threading
 import numpy as np
 import pytest
 
-from edge.scheduler import (
-    CameraMonitor,
-    LatencyStats,
-    RateConfig,
-    Scheduler,
-    analyze,
-    measure_latency,
-)
+from edge.feasibility import LatencyStats, RateConfig, analyze, measure_latency
+from edge.scheduler import CameraMonitor, Scheduler
 from edge.window import FrameWindow
 
 CAMS = ["front", "front_left", "rear_left", "rear_right", "front_right"]
@@ -401,7 +395,6 @@ def test_advice_when_the_overhead_alone_does_not_fit():
 def test_one_outlier_does_not_flip_a_feasible_plan():
     """Feasibility is judged on the 95th percentile of the runs: a single slow run among 30 (a page
     fault, another process on the core) leaves the decision where the other 29 put it."""
-    from edge.scheduler import LatencyStats, RateConfig, analyze
 
     cfg = RateConfig(hz=5.0)
     steady = [0.030 + 0.0001 * (i % 7) for i in range(30)]

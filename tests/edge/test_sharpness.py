@@ -11,7 +11,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from edge import sharpness as S
-from edge.sharpness import BadFrame, frame_stats, laplacian_variance, luma, y_plane
+from edge.sharpness import frame_stats, laplacian_variance, luma, y_plane
+from edge.types import FrameError
 
 
 def reference(gray):
@@ -167,7 +168,7 @@ def test_y_planes():
     (np.zeros(96, np.float32), 8, 8, "nv12"), (None, 8, 8, "nv12"), (np.zeros(96, np.uint8), 7, 8, "i420"),
     (np.zeros(10, np.uint8), 8, 8, "yuyv"), (np.zeros(96, np.uint8), 0, 8, "nv12")])
 def test_y_plane_rejects(args):
-    with pytest.raises(BadFrame) as err:
+    with pytest.raises(FrameError) as err:
         y_plane(*args)
     assert err.value.reason == "yuv"
 
@@ -191,7 +192,7 @@ def test_y_plane_rejects(args):
     (np.zeros((0, 10, 3), np.uint8), "auto", "size"),
 ])
 def test_bad_frames_raise_badframe_with_a_reason(image, layout, reason):
-    with pytest.raises(BadFrame) as err:
+    with pytest.raises(FrameError) as err:
         frame_stats(image, layout)
     assert err.value.reason == reason
     assert isinstance(err.value, ValueError) and "\n" not in str(err.value)

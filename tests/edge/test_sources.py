@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from calib import load_rig
-from calib.errors import UserError
+from earlap.errors import UserError
 from edge.sharpness import frame_stats
 from edge.sources import (
     BagConfig,
@@ -31,7 +31,7 @@ from edge.sources import (
     SyntheticConfig,
     check_frame,
 )
-from edge.sources.base import BadCameraFrame
+from edge.types import FrameError
 from edge.sources.folder import read_timestamps, stamp_from_name
 from edge.sources.opencv import classify_uri
 from sim.source import SyntheticRunner, SyntheticSource, cache_key
@@ -86,7 +86,7 @@ def test_check_frame_and_conversions():
         (CameraFrame("c", 0.0, 0, bgr, "rgb565"), "format"),
         (CameraFrame("c", 0.0, 0, bgr[:4, :4]), "size"),
     ]:
-        with pytest.raises(BadCameraFrame) as e:
+        with pytest.raises(FrameError) as e:
             check_frame(bad)
         assert e.value.reason == reason
 
@@ -257,7 +257,7 @@ def test_scripted_camera_faults(syn):
     bad = [f for f in rl if f.meta.get("corrupt")]
     assert bad and all(1.0 <= f.seq / 25 + r.phases[2] < 2.0 for f in bad)  # seq: the frame's true time
     for f in bad:
-        with pytest.raises(BadCameraFrame):
+        with pytest.raises(FrameError):
             check_frame(f)
     for f in rl:
         if not f.meta.get("corrupt"):
@@ -422,7 +422,7 @@ def test_folder_unreadable_image_is_a_counted_bad_frame(small, tmp_path):
     s = FolderSource(FolderConfig(camera="front", path=str(tmp_path / "u"), stamp_from="rate", realtime=False), rig)().streams[0]
     got = list(s.read())
     assert len(got) == 2 and got[1].image is None and s.stats["unreadable"] == 1
-    with pytest.raises(BadCameraFrame):
+    with pytest.raises(FrameError):
         check_frame(got[1])
 
 

@@ -9,7 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from edge.sharpness import frame_stats
-from edge.window import Frame, FrameWindow
+from edge.window import FrameWindow, WindowEntry
 
 
 def img(k):
@@ -21,7 +21,7 @@ def test_best_is_sharpest_and_take_clears():
     for seq, s in enumerate([3.0, 9.0, 1.0, 4.0]):
         assert w.push(img(seq), s, 100.0 + seq, 10.0 + 0.04 * seq, seq)
     best = w.best()
-    assert isinstance(best, Frame) and best.seq == 1 and best.sharpness == 9.0 and best.brightness == 101.0
+    assert isinstance(best, WindowEntry) and best.seq == 1 and best.sharpness == 9.0 and best.brightness == 101.0
     assert len(w) == 4  # best() keeps the window
     taken = w.take_best()
     assert taken.seq == 1 and len(w) == 0 and w.best() is None and w.take_best() is None

@@ -11,7 +11,7 @@ import pytest
 import torch
 
 import models
-from calib.errors import UserError
+from earlap.errors import UserError
 from edge.bundle import load_bundle, sha256_file
 from export.build import _check_drop, _Stages
 from export.cli import main
@@ -135,6 +135,31 @@ def test_bad_flag_combinations_fail_before_work(tiny_ckpt, tmp_path, capsys, ext
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and message in err[0], err
     assert not out.exists() and list(tmp_path.iterdir()) == []
+
+
+def test_library_options_name_the_option_and_the_command_line_its_flag(tiny_ckpt, tmp_path):
+    from earlap.errors import OptionError
+    from export.build import build
+    from export.options import BuildOptions
+
+    with pytest.raises(OptionError) as e:
+        BuildOptions(prune_size=1.5)
+    assert str(e.value) == "prune_size 1.5: a fraction to remove, must be in (0, 1)"
+    assert str(e.value.spelled()) == "--prune-size 1.5: a fraction to remove, must be in (0, 1)"
+    with pytest.raises(OptionError, match="^int8 needs calibration images: give calib DIR"):
+        BuildOptions(int8=True)
+    with pytest.raises(OptionError, match="^ladder: '2560x1536' is larger than imgsz 1280 768"):
+        BuildOptions(ladder="2560x1536")
+    assert BuildOptions(ladder="960x576, 640x384", targets="tensorrt,cpu,cpu", int8=True, calib="x").ladder == [(960, 576), (640, 384)]
+    with pytest.raises(Exception, match="prune_sise"):  # a misspelt option is refused by name (pydantic)
+        BuildOptions(prune_sise=0.2)
+    # the library API: checkpoint, folder, options; the options are the provenance (no command line)
+    out = build(tiny_ckpt, tmp_path / "lib", BuildOptions(imgsz=(128, 96), latency_runs=0))
+    prov = load_bundle(out, verify=True).info.provenance
+    assert prov["command"] is None and prov["options"]["imgsz"] == [128, 96] and prov["options"]["relu"] is False
+    with pytest.raises(OptionError, match="^imgsz 130 96: both must be positive multiples"):
+        build(tiny_ckpt, tmp_path / "lib2", BuildOptions(imgsz=(130, 96), latency_runs=0))
+    assert not (tmp_path / "lib2").exists()
 
 
 def test_existing_out_and_bad_calibration_folder(tiny_ckpt, tmp_path, capsys):

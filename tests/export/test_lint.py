@@ -7,7 +7,7 @@ import onnx
 import pytest
 from onnx import TensorProto, helper, numpy_helper
 
-from calib.errors import UserError
+from earlap.errors import UserError
 from export.cli import main
 from export.lint import lint_file, lint_model
 

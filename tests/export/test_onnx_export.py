@@ -9,7 +9,7 @@ import onnx
 import pytest
 import torch
 
-from calib.errors import UserError
+from earlap.errors import UserError
 from export.lint import lint_model
 from export.onnx_export import (
     attach_image_input, check_imgsz, export_core, export_fp32, ort_session, prepare_for_export, read_metadata,
@@ -137,3 +137,20 @@ def test_dynamo_exporter_also_works(make_tiny_model):
     with torch.no_grad():
         ref = m(torch.from_numpy(x))[0].numpy()
     assert np.abs(y[..., 4:] - ref[..., 4:]).max() <= 1e-4
+
+
+def test_a_static_batch_graph_computes_each_frame_as_the_batch_one_graph(make_tiny_model):
+    m = make_tiny_model().eval()
+    prepared = prepare_for_export(m)
+    g1 = export_core(prepared, (64, 64))
+    g3 = export_core(prepared, (64, 64), batch=3)
+    assert [d.dim_value for d in g3.graph.input[0].type.tensor_type.shape.dim] == [3, 3, 64, 64]
+    x = np.random.default_rng(1).random((3, 3, 64, 64), dtype=np.float32)
+    y3 = ort_session(g3.SerializeToString()).run(None, {"images": x})[0]
+    s1 = ort_session(g1.SerializeToString())
+    y1 = np.concatenate([s1.run(None, {"images": x[i:i + 1]})[0] for i in range(3)])
+    # the same float32 graph per frame: equal up to the kernels' summation order across a batch
+    scale = np.abs(y1).max(axis=(0, 1), keepdims=True) + 1.0
+    assert np.abs(y3 - y1).max(axis=(0, 1), keepdims=True).max() <= (1e-5 * scale).max()
+    with pytest.raises(ValueError, match="batch"):
+        export_core(prepared, (64, 64), batch=0)

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 import models
-from calib.errors import UserError
+from earlap.errors import UserError
 from export.activation import count_activations, swap_to_relu
 from export.prune import check_round_to, count_macs, count_params, prune_once, prune_to_target
 
@@ -149,7 +149,7 @@ def test_bad_pruning_targets(make_tiny_model):
     for kw in ({"size": 1.0}, {"size": 0.0}, {"macs": 1.5}, {"size": 0.2, "macs": 0.2}, {}):
         with pytest.raises(UserError):
             prune_to_target(m, progress=False, **kw)
-    with pytest.raises(UserError, match="--importance"):
+    with pytest.raises(UserError, match="^importance 'taylor'"):
         prune_once(m, 0.1, importance="taylor")
 
 

@@ -12,7 +12,7 @@ import onnx
 import pytest
 from onnx import TensorProto, numpy_helper
 
-from calib.errors import UserError
+from earlap.errors import UserError
 from edge.letterbox import letterbox
 from export import quantize as qz
 from export import tensorrt as trt

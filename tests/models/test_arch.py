@@ -12,7 +12,7 @@ import torch
 from torch import nn
 
 import models
-from calib.errors import UserError
+from earlap.errors import UserError
 from models import common
 from models import config as cfgmod
 from models.checkpoint import read_payload

@@ -16,7 +16,7 @@ import torch
 from torch import nn
 
 import models
-from calib.errors import UserError
+from earlap.errors import UserError
 from models import common
 from models.checkpoint import CKPT_FORMAT, Inert, read_payload
 

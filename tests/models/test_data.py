@@ -7,7 +7,7 @@ import cv2
 import numpy as np
 import pytest
 
-from calib.errors import UserError
+from earlap.errors import UserError
 from models import augment as aug
 from models.data import (BatchLoader, YoloDataset, collate, label_path_for, list_images, load_data_config,
                          read_image, read_labels)

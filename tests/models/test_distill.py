@@ -10,7 +10,7 @@ import pytest
 import torch
 
 import models
-from calib.errors import UserError
+from earlap.errors import UserError
 from models.cli import main as cli
 from models.distill import DistillLoss, check_teacher, teacher_outputs
 from models.loss import DetectionLoss

@@ -339,7 +339,7 @@ def test_bad_input(tmp_path, capsys, monkeypatch):
         host_isa.cache_clear()
     assert not (tmp_path / "a").exists()
     # The library refuses the same, one line each.
-    from calib.errors import UserError
+    from earlap.errors import UserError
 
     m = models.build_model("yolov5n", nc=3, names=NAMES)
     with pytest.raises(UserError, match="no CUDA device"):

@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 import pytest
 
-from calib.errors import UserError
+from earlap.errors import UserError
 from models import metrics as mt
 from models.evaluate import evaluate, score
 from models.evaluate import detections

@@ -12,7 +12,7 @@ import torch
 from torch import nn
 
 import models
-from calib.errors import UserError
+from earlap.errors import UserError
 from models.cli import main as cli
 from models.data import BatchLoader, YoloDataset, load_data_config
 from models.loss import DetectionLoss

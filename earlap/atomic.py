@@ -14,7 +14,7 @@ import pathlib
 import tempfile
 from collections.abc import Iterator
 
-from calib.errors import UserError
+from earlap.errors import UserError
 
 
 def default_file_mode(executable: bool = False) -> int:

@@ -11,7 +11,7 @@ import importlib
 import logging
 import sys
 
-from calib.errors import UserError, run_cli
+from earlap.errors import UserError, run_cli
 
 
 class StderrHandler(logging.StreamHandler):
