@@ -393,7 +393,8 @@ def test_budget_cpu_times(benchmark, yolov5n, frame, one_cv2_thread):
         samples.setdefault(name, []).append(1e3 * (clock() - c0))
         return r
 
-    for _ in range(16):
+    # 16 interleaved rounds when it measures; 3 when benchmarks are off (make test: the code runs, nothing is timed)
+    for _ in range(3 if benchmark.disabled else 16):
         timed("pre_uint8_bgr", lambda: pres["uint8_nhwc"].put(0, frame))
         timed("pre_uint8_rgb", lambda: rgb.put(0, frame))
         timed("pre_float32", lambda: pres["float32_nchw"].put(0, frame))

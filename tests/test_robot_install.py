@@ -41,7 +41,9 @@ def robot(tmp_path_factory):
     env_dir = tmp / "venv"
     venv.EnvBuilder(with_pip=True, clear=True).create(env_dir)
     py = env_dir / "bin" / "python"
-    r = subprocess.run([str(py), "-m", "pip", "install", "--quiet", str(wheel)], capture_output=True, text=True, cwd=tmp)
+    # --no-compile: no bytecode for the dependencies' sources (a third of the install's time here)
+    r = subprocess.run([str(py), "-m", "pip", "install", "--quiet", "--no-compile", str(wheel)], capture_output=True,
+                       text=True, cwd=tmp)
     assert r.returncode == 0, r.stderr[-3000:]
     return {"wheel": wheel, "py": py, "bin": env_dir / "bin", "tmp": tmp}
 
@@ -84,9 +86,11 @@ def test_the_runtime_imports_nothing_of_the_workstation(robot):
 
 
 def _config(robot, sources: list[dict]) -> Path:
+    # camera only (no LiDAR source): range off, which also spares the fresh install numba's ~40 s
+    # first compile of the LiDAR kernels (measured here; the in-tree tests run them)
     cfg = {"version": 1, "robot_id": "r1", "rig": "pkg:calib/rigs/d455x5.yaml", "bundle": "pkg:edge/bundles/demo",
            "mode": "best-effort", "cameras": ["front"], "rate": {"hz": 5.0}, "sources": sources,
-           "metrics": {"enabled": False}, "transport": {"enabled": False}}
+           "filters": {"range": {"enabled": False}}, "metrics": {"enabled": False}, "transport": {"enabled": False}}
     p = robot["tmp"] / f"cfg-{len(list(robot['tmp'].glob('cfg-*.yaml')))}.yaml"
     p.write_text(json.dumps(cfg))  # JSON is YAML
     return p
