@@ -43,7 +43,7 @@ import numpy as np
 
 from earlap.errors import UserError
 from edge.backends.base import Runner, TensorSpec
-from edge.backends.ort import OrtSessionLoader, TensorRTOptions
+from edge.backends import loader_for
 from edge.bundle import Bundle, GraphEntry, load_bundle
 from edge.isa import describe as describe_isa
 from edge.isa import host_isa
@@ -262,32 +262,10 @@ class Detector:
 
         def open_graph(key: str):
             entry = info.graphs[key]
-            gpath = self.bundle.path(entry)
-            if backend == "ort":
-                trt = TensorRTOptions(
-                    fp16=trt_fp16,
-                    int8=(entry.precision == "int8") if trt_int8 is None else bool(trt_int8),
-                    cache_dir=None if trt_cache_dir is None else str(trt_cache_dir),
-                    workspace_gb=trt_workspace_gb,
-                    device_id=device_id,
-                )
-                loader = OrtSessionLoader(
-                    gpath,
-                    providers if providers is not None else default_providers,
-                    threads=threads,
-                    spinning=spinning,
-                    optimization=optimization,
-                    allow_fallback=allow_fallback,
-                    tensorrt=trt,
-                    device_id=device_id,
-                )
-            else:
-                from edge.backends.tensorrt import TensorRTLoader
-
-                eng = engine
-                if eng is None:
-                    eng = self.bundle.root / "tensorrt" / (os.path.splitext(os.path.basename(entry.file))[0] + ".engine")
-                loader = TensorRTLoader(eng, device_id=device_id)
+            loader = loader_for(self.bundle, entry, backend, providers=providers if providers is not None else default_providers,
+                                threads=threads, spinning=spinning, optimization=optimization, allow_fallback=allow_fallback,
+                                device_id=device_id, engine=engine, trt_fp16=trt_fp16, trt_int8=trt_int8,
+                                trt_cache_dir=trt_cache_dir, trt_workspace_gb=trt_workspace_gb)
             runner = loader()
             try:
                 shapes = check_graph_io(runner, entry, self.bundle, f"{self.bundle.root}/bundle.json: graphs: {entry.file}")
@@ -304,8 +282,6 @@ class Detector:
         self.graph_key = self.bundle.key_of(self.graph)
         self.selection["chosen"] = self.graph_key
         self.graph_path = self.bundle.path(self.graph)
-        where = f"{self.bundle.root}/bundle.json: graphs: {self.graph.file}"
-        del where
 
         self.names: tuple[str, ...] = tuple(self.bundle.names)
         self.nc = info.model.nc

@@ -57,7 +57,7 @@ class TensorRTLoader(Loader):
     def __call__(self) -> "TensorRTRunner":
         trt, cudart = _import_tensorrt()
         if not self.path.is_file():
-            raise UserError(f"TensorRT engine {self.path} does not exist; build it on the target with the bundle's tensorrt/build.sh")
+            raise UserError(f"TensorRT engine {self.path} does not exist; build it on the target with the bundle's tensorrt/build_engine.sh")
         _check(cudart, cudart.cudaSetDevice(self.device_id))
         logger = trt.Logger(trt.Logger.WARNING)
         runtime = trt.Runtime(logger)
@@ -65,7 +65,7 @@ class TensorRTLoader(Loader):
         if engine is None:
             raise UserError(
                 f"{self.path}: TensorRT could not deserialize this engine (built with another TensorRT version or GPU?); "
-                "rebuild it on this machine with the bundle's tensorrt/build.sh"
+                "rebuild it on this machine with the bundle's tensorrt/build_engine.sh"
             )
         return TensorRTRunner(trt, cudart, engine, self.path)
 

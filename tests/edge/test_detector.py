@@ -672,6 +672,26 @@ def test_native_tensorrt_backend_imports_cleanly_and_fails_in_one_line(small_bun
     one_line_user_error(lambda: Detector(small_bundle, backend="openvino"), "unknown detector backend")
 
 
+def test_loader_for_builds_each_backends_loader_from_the_bundle(small_bundle):
+    """The detector's backend comes from a loader built from the bundle entry and the settings."""
+    from edge.backends import OrtSessionLoader, TensorRTLoader, loader_for
+    from edge.bundle import load_bundle
+
+    b = load_bundle(small_bundle)
+    entry = b.info.graphs["cpu"]
+    ld = loader_for(b, entry, "ort", providers=["CPUExecutionProvider"], threads=1)
+    assert isinstance(ld, OrtSessionLoader)
+    runner = ld()
+    try:
+        assert [i.name for i in runner.inputs] == [entry.input_name] and runner.providers == ["CPUExecutionProvider"]
+    finally:
+        runner.close()
+    trt = loader_for(b, entry, "tensorrt", providers=None)
+    assert isinstance(trt, TensorRTLoader) and trt.path == b.root / "tensorrt" / (Path(entry.file).stem + ".engine")
+    assert loader_for(b, entry, "tensorrt", providers=None, engine="/x/y.plan").path == Path("/x/y.plan")
+    one_line_user_error(lambda: loader_for(b, entry, "openvino", providers=None), "unknown detector backend")
+
+
 # --------------------------------------------------------------------------- end to end with a real tiny YOLOv5
 
 
