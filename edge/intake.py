@@ -20,6 +20,8 @@ from collections.abc import Callable
 
 import numpy as np
 
+from edge.metrics import NO_CPU
+from edge.sharpness import frame_stats
 from edge.sources.base import CameraFrame, Pose, Scan, Stream, check_frame
 from edge.types import FrameError
 
@@ -116,21 +118,6 @@ def lower_priority(increment: int) -> None:
         pass
 
 
-class _NoCpu:
-    def register(self, component: str) -> None:
-        pass
-
-    def finish(self) -> None:
-        pass
-
-    def add(self, component: str, seconds: float) -> None:
-        pass
-
-
-NO_CPU = _NoCpu()
-"""A CPU meter that measures nothing (``edge.metrics.CpuMeter`` has the same three methods)."""
-
-
 class Intake:
     """The windows, the pose history and the scan buffer, fed by :meth:`pump` (one thread per
     stream). ``count(kind, n, detail)`` is where bad items are counted (``edge.logutil.ErrorCounts``)."""
@@ -158,8 +145,6 @@ class Intake:
 
     def take(self, item, kind: str, name: str, cpu=NO_CPU) -> None:
         """One delivered item into its buffer (or counted as bad)."""
-        from edge.sharpness import frame_stats
-
         now = time.monotonic()
         st = self.stats[name]
         st["items"] += 1

@@ -147,6 +147,22 @@ class CpuMeter:
                 "per_thread_available": bool(table)}
 
 
+class _NoCpu:
+    """A CPU meter that measures nothing (:class:`CpuMeter`'s three methods), for parts run without one."""
+
+    def register(self, component: str) -> None:
+        pass
+
+    def finish(self) -> None:
+        pass
+
+    def add(self, component: str, seconds: float) -> None:
+        pass
+
+
+NO_CPU = _NoCpu()
+
+
 class _Handler(BaseHTTPRequestHandler):
     server_version = "earlap-edge"
 

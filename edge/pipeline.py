@@ -22,7 +22,9 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from edge.intake import NO_CPU
+from edge.metrics import NO_CPU
+from edge.observation import make_observation
+from edge.size import size_score
 
 __all__ = ["Pipeline", "StageCounts", "StageObserver", "compensate"]
 
@@ -105,9 +107,6 @@ class Pipeline:
     def process(self, cam: str, wframe, dets) -> None:
         """One frame's detections (``edge.types.Detections``, or None when the detector rejected the
         frame) from the window frame ``wframe`` (its ``image`` is the ``CameraFrame``)."""
-        from edge.observation import make_observation
-        from edge.size import size_score
-
         cf = wframe.image
         if dets is None:
             self.count("detector_rejected_frame", detail=f"camera {cam} seq {cf.seq}")
