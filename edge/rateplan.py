@@ -127,6 +127,7 @@ def choose_rung(rungs, first_detector, make_detector: Callable, frames: list, ra
     n = len(frames)  # one per camera
     tried = []
     chosen = None
+    det = first_detector
     try:
         for i, (size, _) in enumerate(rungs):
             det = first_detector if i == 0 else make_detector(size)
@@ -140,9 +141,12 @@ def choose_rung(rungs, first_detector, make_detector: Callable, frames: list, ra
             if opt.feasible:
                 chosen = tried[-1]
                 break
-    except BaseException:
-        for _, d, _ in tried[1:]:
-            d.close()
+    except BaseException:  # release every detector opened here, the one being measured too
+        opened = {id(d): d for _, d, _ in tried}
+        opened[id(det)] = det
+        for d in opened.values():
+            if d is not first_detector:
+                d.close()
         raise
     if chosen is None:  # best effort: the rung closest to fitting
         chosen = max(tried, key=lambda t: t[2].plan.slack_s)

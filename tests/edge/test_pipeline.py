@@ -163,3 +163,32 @@ def test_motion_compensation_moves_the_scan_to_the_frame_moment(world):
     ref = (np.linalg.inv(T_frame @ T_bl) @ world_pts.T).T[:, :3]
     assert np.abs(moved - ref).max() < 1e-3 * max(1.0, float(np.abs(ref).max()))
     assert compensate(pts, 0.5, 0.5, T_frame, ph, T_bl) is pts  # same moment: untouched
+
+
+def test_choose_rung_releases_the_detector_it_was_measuring_when_measuring_fails():
+    from edge.feasibility import RateConfig
+    from edge.rateplan import choose_rung
+
+    class Det:
+        def __init__(self, fail):
+            self.fail, self.closed = fail, False
+            self.width, self.height = 64, 64
+            self.graph = SimpleNamespace(accuracy=None, form=None, precision="fp32")
+            self.graph_key, self.selection = "g", {}
+
+        def detect(self, frames):
+            if self.fail:
+                raise RuntimeError("driver gone")
+            return [None] * len(frames)
+
+        def close(self):
+            self.closed = True
+
+    first, second = Det(False), Det(True)
+    # the first rung is far too slow for any budget: choose_rung moves on to the second, which fails
+    first.detect = lambda frames: __import__("time").sleep(0.2) or [None] * len(frames)
+    frames = [SimpleNamespace(camera=c) for c in ("a", "b", "c", "d", "e")]
+    with pytest.raises(RuntimeError, match="driver gone"):
+        choose_rung([((64, 64), None), ((32, 32), None)], first, lambda size: second, frames,
+                    RateConfig(warmup_runs=0, measure_runs=5), "strict", echo=lambda line: None)
+    assert second.closed and not first.closed  # the caller's own detector stays the caller's
