@@ -60,6 +60,18 @@ def _pct(a, q):
     return round(float(np.percentile(a, q)), 2) if len(a) else None
 
 
+def _timed(fn, sink: list):
+    """``fn`` that appends each call's wall time (ms) to ``sink``."""
+    def timed(*args):
+        t0 = time.perf_counter()
+        try:
+            return fn(*args)
+        finally:
+            sink.append(1e3 * (time.perf_counter() - t0))
+
+    return timed
+
+
 def run_once(solver: str, headroom: float, duration_s: float, out_dir: Path) -> dict:
     """One demo run with the variant; returns its measurements."""
     import edge.reconciler as rec
@@ -75,14 +87,7 @@ def run_once(solver: str, headroom: float, duration_s: float, out_dir: Path) -> 
     })
     f3_ms: list[float] = []
     orig = rec.Reconciler.update
-
-    def timed(self, obs):
-        t0 = time.perf_counter()
-        try:
-            return orig(self, obs)
-        finally:
-            f3_ms.append(1e3 * (time.perf_counter() - t0))
-
+    timed = _timed(orig, f3_ms)
     runs: list[float] = []
     d = Daemon(cfg, demo_config_path().parent, out_dir, duration_s=duration_s, status=False, progress=False,
                install_signals=False)
@@ -96,16 +101,7 @@ def run_once(solver: str, headroom: float, duration_s: float, out_dir: Path) -> 
             d.close()
             return {"solver": solver, "headroom": headroom, "infeasible": True, "graph": d.detector.graph_key,
                     "busy_ms": round(1e3 * a.plan.busy_s, 2), "budget_ms": round(1e3 * a.plan.budget_s, 2)}
-        detect = d.detect  # the scheduler is built in run() and calls this instance's detect
-
-        def timed_detect(cams, frames):
-            t0 = time.perf_counter()
-            try:
-                return detect(cams, frames)
-            finally:
-                runs.append(1e3 * (time.perf_counter() - t0))
-
-        d.detect = timed_detect
+        d.detect = _timed(d.detect, runs)  # the scheduler is built in run() and calls this instance's detect
         s = d.run()
     finally:
         rec.Reconciler.update = orig

@@ -149,8 +149,10 @@ def test_a_static_batch_graph_computes_each_frame_as_the_batch_one_graph(make_ti
     y3 = ort_session(g3.SerializeToString()).run(None, {"images": x})[0]
     s1 = ort_session(g1.SerializeToString())
     y1 = np.concatenate([s1.run(None, {"images": x[i:i + 1]})[0] for i in range(3)])
-    # the same float32 graph per frame: equal up to the kernels' summation order across a batch
+    # the same float32 graph per frame: equal up to the kernels' summation order, which may differ
+    # with the batch (other blockings on other CPUs): 1e-4 of each column's magnitude; a graph that
+    # mixed frames up would be off by O(1) of it
     scale = np.abs(y1).max(axis=(0, 1), keepdims=True) + 1.0
-    assert np.abs(y3 - y1).max(axis=(0, 1), keepdims=True).max() <= (1e-5 * scale).max()
+    assert np.all(np.abs(y3 - y1) <= 1e-4 * scale)
     with pytest.raises(ValueError, match="batch"):
         export_core(prepared, (64, 64), batch=0)
