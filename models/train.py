@@ -254,7 +254,7 @@ def _check_settings(model, cfg: DataConfig, *, imgsz, crop, epochs, optimizer, l
 
 def _train(model, data, *, imgsz, epochs, out, batch, crop, optimizer, lr0, schedule, hyp, workers, seed, patience,
            val_images, val_every, final_eval, progress, provenance, _resume_state, dev, amp, channels_last, sync_bn,
-           world, teacher=None, distill_weight: float = 1.0) -> TrainResult:
+           world, teacher=None, distill_weight: float = 1.0, threads=None) -> TrainResult:
     import torch
 
     import models
@@ -347,6 +347,8 @@ def _train(model, data, *, imgsz, epochs, out, batch, crop, optimizer, lr0, sche
         "epochs": epochs, "hyp": dataclasses.asdict(hyp),
         "world_size": world.world_size, "device": dev.type, "amp": amp or "off", "channels_last": bool(channels_last),
         "sync_bn": bool(sync_bn and world.distributed),
+        "runtime": {"nproc": world.local_world_size, "threads": threads, "workers": workers, "patience": patience,
+                    "val_images": val_images, "val_every": val_every},
         "distill": None if teacher is None else {"weight": float(distill_weight), "on": "raw head outputs per level"},
         **(provenance or {}),
     }
@@ -540,7 +542,7 @@ def train(model, data, *, imgsz: tuple[int, int], epochs: int, out, batch: int =
                       val_images=val_images, val_every=val_every, final_eval=final_eval, progress=progress,
                       provenance=provenance, _resume_state=_resume_state, dev=dev, amp=amp_mode,
                       channels_last=channels_last, sync_bn=sync_bn, world=world, teacher=teacher,
-                      distill_weight=distill_weight)
+                      distill_weight=distill_weight, threads=threads)
     finally:
         torch.set_num_threads(before)
         dd.revert_sync_batchnorm(model)
@@ -575,15 +577,17 @@ def add_arguments(p) -> None:
     p.add_argument("--schedule", choices=SCHEDULES, default="linear", help="learning-rate decay (default linear)")
     p.add_argument("--crop", nargs=2, type=int, metavar=("W", "H"), default=None,
                    help="train on native-scale W x H windows of the letterboxed frames (e.g. 640 384)")
-    p.add_argument("--workers", type=int, default=2, help="image loading threads (default 2)")
+    p.add_argument("--workers", type=int, default=None, help="image loading threads (default 2)")
     p.add_argument("--threads", type=int, default=None,
                    help="torch threads per process (default: all cores / processes on this machine)")
     p.add_argument("--seed", type=int, default=0, help="seed of initialization, shuffling and augmentation")
-    p.add_argument("--patience", type=int, default=0, help="stop after N epochs without improvement (0: never)")
+    p.add_argument("--patience", type=int, default=None,
+                   help="stop after N epochs without improvement (default 0: never)")
     p.add_argument("--hyp", metavar="HYP.yaml", default=None, help="override hyperparameters (see docs/training.md)")
     p.add_argument("--mosaic", type=float, default=None, help="probability of a 4-image mosaic (default 1.0)")
-    p.add_argument("--val-images", type=int, default=None, help="per-epoch validation on the first N val images")
-    p.add_argument("--val-every", type=int, default=1, help="validate every N epochs (default 1; always the last)")
+    p.add_argument("--val-images", type=int, default=None,
+                   help="per-epoch validation on the first N val images (default, or 0: all)")
+    p.add_argument("--val-every", type=int, default=None, help="validate every N epochs (default 1; always the last)")
     p.add_argument("--device", default="auto", help="auto (CUDA if available, else CPU), cpu, cuda or cuda:N")
     p.add_argument("--amp", default="auto", choices=AMP_MODES,
                    help="mixed precision: auto (fp16 on CUDA, off on CPU), off, fp16 (CUDA), bf16 (AVX512-BF16/AMX CPUs)")
@@ -606,11 +610,20 @@ def _need(args, *names):
             raise UserError(f"--{n.replace('_', '-')} is required (unless --resume)")
 
 
-def _runtime(args) -> dict:
-    """The settings that may be given again on --resume (they do not change what is trained)."""
-    return {"workers": args.workers, "patience": args.patience, "val_images": args.val_images,
-            "val_every": args.val_every, "threads": args.threads, "device": args.device, "amp": args.amp,
-            "channels_last": args.channels_last, "sync_bn": args.sync_bn}
+RUNTIME_DEFAULTS = {"workers": 2, "patience": 0, "val_images": None, "val_every": 1, "threads": None}
+"""How a run is run (not what it trains): given again on --resume or taken from the run's args.yaml."""
+
+
+def _runtime(args, recorded: dict | None = None) -> dict:
+    """The runtime settings of ``args``: those given on the command line, else ``recorded`` (the
+    run's own, on --resume), else :data:`RUNTIME_DEFAULTS`; plus device, amp, channels-last, sync-bn."""
+    kw = dict(RUNTIME_DEFAULTS)
+    kw.update({k: v for k, v in (recorded or {}).items() if k in kw})
+    kw.update({k: getattr(args, k) for k in kw if getattr(args, k) is not None})
+    if kw["val_images"] == 0:
+        kw["val_images"] = None
+    return {**kw, "device": args.device, "amp": args.amp, "channels_last": args.channels_last,
+            "sync_bn": args.sync_bn}
 
 
 def _prepare(args):
@@ -669,7 +682,12 @@ def run(args) -> int:
                         "processes)")
     dev = dd.resolve_device(args.device)
     dd.resolve_amp(args.amp, dev)
-    nproc = 1 if args.nproc is None else args.nproc
+    point = _resume_point(Path(args.out), args.epochs) if args.resume else None
+    # a run resumes as it ran (processes, threads, validation) unless told otherwise
+    recorded = {} if point is None else dict(point[1]["args"].get("runtime")
+                                             or {"nproc": point[1]["args"].get("world_size", 1)})
+    rt = _runtime(args, recorded)
+    nproc = args.nproc if args.nproc is not None else 1 if dd.under_launcher() else int(recorded.get("nproc") or 1)
     dd.check_nproc(nproc, dev)
     check_sync_bn(args.sync_bn, max(nproc, world.world_size), dev)
     if args.batch <= 0:
@@ -677,8 +695,8 @@ def run(args) -> int:
     if nproc > 1:
         # Check here what can be checked without the images, so that a mistake is one line
         # before any process starts; then the same command runs in each of torchrun's workers.
-        if args.resume:
-            _, st, _ = _resume_point(Path(args.out), args.epochs)
+        if point is not None:
+            st = point[1]
             data, imgsz = load_data_config(st["args"]["data"]["yaml"]), st["args"]["imgsz"]
         else:
             model, data, kw = _prepare(args)
@@ -686,12 +704,12 @@ def run(args) -> int:
                                     optimizer=kw["optimizer"], lr0=kw["lr0"], schedule=kw["schedule"], hyp=kw["hyp"])[0]
         # the labels and image headers, as each worker will open them
         YoloDataset.from_config(data, "train", tuple(imgsz))
-        YoloDataset(data.images("val")[: args.val_images or None], data.nc, tuple(imgsz), source=f"{data.yaml_path} [val]")
-        return dd.launch(nproc, module_argv(args), threads=args.threads)
+        YoloDataset(data.images("val")[: rt["val_images"]], data.nc, tuple(imgsz), source=f"{data.yaml_path} [val]")
+        return dd.launch(nproc, module_argv(args), threads=rt["threads"])
     if not world.main:  # logs from rank 0 only (warnings and errors from all)
         logging.getLogger().setLevel(logging.WARNING)
     if args.resume:
-        res = resume(Path(args.out), epochs=args.epochs, **_runtime(args))
+        res = resume(Path(args.out), epochs=args.epochs, **rt)
     else:
         model, data, kw = _prepare(args)
         res = train(model, data, **kw)

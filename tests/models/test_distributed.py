@@ -177,8 +177,8 @@ def test_ddp_run_resumes_like_an_uninterrupted_one(tmp_path):
     The learning rate is constant (lrf 1, no warm-up), so a run told to stop after 2 epochs is
     the first 2 epochs of a 3-epoch one; nbs 8 over a global batch of 4 accumulates 2 batches per
     step (the no_sync path). The uninterrupted run goes through ``edge-models train --nproc 2``
-    (the launcher), the other through ``torchrun -m models.train``, then ``... --resume``; they
-    run side by side.
+    (the launcher), the other through ``torchrun -m models.train``, then ``edge-models train
+    --resume`` without ``--nproc`` or ``--threads`` (the run's own are used); they run side by side.
     """
     yml = make_dataset(tmp_path / "ds", n_train=8)
     (tmp_path / "hyp.yaml").write_text("nbs: 8\nwarmup_epochs: 0\nlrf: 1.0\nscale: 0.1\nmosaic: 0\n")
@@ -192,8 +192,8 @@ def test_ddp_run_resumes_like_an_uninterrupted_one(tmp_path):
     try:
         run([*TORCHRUN, "-m", "models.train", *common, "--epochs", 2, "--out", tmp_path / "split"], cwd=tmp_path)
         assert models.load_checkpoint(tmp_path / "split" / "last.pt").epoch == 2
-        run([*TORCHRUN, "-m", "models.train", "--out", tmp_path / "split", "--resume", "--epochs", 3, "--threads", 1],
-            cwd=tmp_path)
+        # resumed through the launcher without --nproc: the run's own 2 processes and 1 thread
+        run([edge_models, "train", "--out", tmp_path / "split", "--resume", "--epochs", 3], cwd=tmp_path)
     finally:
         out, _ = straight.communicate(timeout=180)
     assert straight.returncode == 0, out[-5000:]
@@ -201,6 +201,8 @@ def test_ddp_run_resumes_like_an_uninterrupted_one(tmp_path):
     a = models.load_checkpoint(tmp_path / "straight" / "last.pt")
     b = models.load_checkpoint(tmp_path / "split" / "last.pt")
     assert a.epoch == b.epoch == 3 and b.train_state["args"]["world_size"] == 2
+    assert b.train_state["args"]["runtime"] == {"nproc": 2, "threads": 1, "workers": 1, "patience": 0,
+                                                "val_images": 1, "val_every": 1}
     for k, v in a.model.state_dict().items():  # the EMA
         assert torch.equal(v, b.model.state_dict()[k]), k
     for k, v in a.train_state["model"].items():  # the training weights

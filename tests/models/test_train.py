@@ -116,6 +116,9 @@ def test_resume_continues_from_the_saved_epoch(tmp_path, capsys, monkeypatch):
     assert [r["epoch"] for r in three] == ["1", "2", "3"] and three[:2] == two
     last = models.load_checkpoint(tmp_path / "split" / "last.pt")
     assert last.epoch == 3 and last.provenance["epochs"] == 3
+    # ... with the run's own runtime settings (none given again)
+    assert last.provenance["runtime"] == {"nproc": 1, "threads": 1, "workers": 1, "patience": 0, "val_images": None,
+                                          "val_every": 1}
     # Resuming restored weights, optimizer, EMA and schedule: the same as never stopping.
     ref = models.load_checkpoint(tmp_path / "straight" / "last.pt")
     for k, v in ref.model.state_dict().items():
