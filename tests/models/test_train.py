@@ -95,7 +95,7 @@ def test_resume_continues_from_the_saved_epoch(tmp_path, capsys, monkeypatch):
     common = [str(c) for c in common]
     assert cli(["train", *common, "--out", str(tmp_path / "straight")]) == 0
     # The same run, interrupted while validating epoch 3 (after last.pt of epoch 2 was written).
-    import models.train as mtrain
+    import models.train_loop as mtrain
 
     calls = []
     real_evaluate = mtrain.evaluate
