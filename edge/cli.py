@@ -6,6 +6,7 @@ COMMANDS = {
     "run": ("edge.commands.run", "run the on-robot daemon (no config: the synthetic demo)"),
     "plan": ("edge.commands.plan", "measure the detector and print the rate-scheduling analysis"),
     "receive": ("edge.commands.receive", "a minimal base-station receiver that acknowledges and stores reports"),
+    "keys": ("edge.commands.keys", "write a CURVE key pair for the robot-base link"),
 }
 
 

@@ -144,7 +144,7 @@ class Daemon:
             from edge.transport import Forwarder, ForwarderConfig
 
             fwd_cfg = ForwarderConfig(**cfg.transport.model_dump(exclude={"enabled", "flush_timeout_s"}))
-            self.forwarder = Forwarder(self.outbox_path, fwd_cfg)
+            self.forwarder = Forwarder(self.outbox_path, fwd_cfg, base_dir=self.config_dir)
         if cfg.metrics.enabled:
             self.metrics = MetricsServer(self.snapshot, cfg.metrics.host, cfg.metrics.port)
         self._warm_up()

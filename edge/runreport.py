@@ -76,6 +76,26 @@ def snapshot(d) -> dict:
     }
 
 
+def link_summary(fw) -> dict | None:
+    """The link's budget and what went on the wire: bytes per budget window (the largest and the
+    whole run's, from the forwarder's send log) against the budget."""
+    if fw is None:
+        return None
+    cfg, sends = fw.config, list(fw.sends)
+    window = cfg.budget_window_s
+    busiest, j, acc = 0, 0, 0
+    for t, n in sends:  # the largest sum over any interval [t0, t0 + window) that starts at a send
+        acc += n
+        while sends[j][0] <= t - window:
+            acc -= sends[j][1]
+            j += 1
+        busiest = max(busiest, acc)
+    return {"secure": fw.config.curve is not None, "budget_bytes_per_s": cfg.budget_bytes_per_s,
+            "budget_window_s": window, "bytes_sent": fw.stats["bytes_sent"], "messages_sent": len(sends),
+            "busiest_window_bytes": busiest,
+            "window_allowance_bytes": None if fw.budget is None else fw.budget.capacity}
+
+
 def status_line(s: dict) -> str:
     """One line of a :func:`snapshot`."""
     parts = [f"t={s['uptime_s']:5.1f}s"]
@@ -222,7 +242,8 @@ def run_summary(d, cpu: dict, flushed, stuck: list[str]) -> dict:
         "comms": dict(p.f4.stats),
         "reports": {"committed_this_run": c.reports, "outbox": outbox_counts,
                     "outbox_path": str(d.outbox_path), "forwarder_flushed": flushed,
-                    "forwarder": dict(d.forwarder.stats) if d.forwarder else None},
+                    "forwarder": dict(d.forwarder.stats) if d.forwarder else None,
+                    "link": link_summary(d.forwarder)},
         "ground_truth": d.gt_score.summary(p.latest) if d.gt_score is not None else None,
         "cpu": cpu_summary(cpu),
         "memory": {"rss_bytes": mem.get("VmRSS"), "rss_anon_bytes": mem.get("RssAnon"), "rss_file_bytes": mem.get("RssFile"),

@@ -24,19 +24,22 @@ matched by (robot id, object id, version), and we keep the reliability logic our
 is already stored) | ``stale`` (a newer version is stored) | ``refused`` (malformed, with a reason).
 A malformed message is counted and answered ``refused``, never fatal.
 
-**Receiver storage** (``OUT/<robot_id>/``): ``<object_id>.json`` (the latest version's header plus
-``received`` time and each image's ``file``) and ``<object_id>.v<version>.<i>.jpg``. Images are
-written first, then the JSON, each atomically (temp file, fsync, ``os.replace``, directory fsync);
-then the older version's JPEGs are removed. The acknowledgement is sent after that, so an ack means
-the report is durable at the base. ``OUT/received.jsonl`` logs every message (key, status, bytes).
-At start the receiver reads the stored JSON files, so it stays idempotent across restarts.
+**Budget** (the paper's S_b, :mod:`edge.linkbudget`): with ``budget_bytes_per_s`` set, every
+window of ``budget_window_s`` seconds carries at most ``budget_bytes_per_s x budget_window_s``
+bytes (resends included). The outbox's priority decides what waits; a superseded version that has
+not left yet is never sent (the outbox lists only each object's latest version); a report larger
+than a whole window's allowance stays pending, logged once and counted (``over_budget``).
+
+**Security** (:mod:`edge.linkauth`): with ``curve`` set, the DEALER is a CURVE client with the
+robot's key pair and the base's pinned public key; without it the link is plain text (a lab) and
+the forwarder warns at start. The base side is :mod:`edge.receiver`.
 """
 
 from __future__ import annotations
 
+import collections
 import json
 import logging
-import re
 import threading
 import time
 from pathlib import Path
@@ -44,12 +47,12 @@ from pathlib import Path
 import zmq
 from pydantic import BaseModel, ConfigDict, Field
 
-from earlap.atomic import atomic_write_bytes
-from earlap.errors import UserError
-from edge.comms import ID_RE, Report
-from edge.outbox import Outbox, fsync_dir
+from edge.comms import Report
+from edge.linkbudget import LinkBudget
+from edge.outbox import Outbox
 
-__all__ = ["ForwarderConfig", "Forwarder", "Receiver", "REPORT_MAGIC", "ACK_MAGIC", "encode_report", "decode_ack"]
+__all__ = ["CurveClientConfig", "ForwarderConfig", "Forwarder", "REPORT_MAGIC", "ACK_MAGIC", "encode_report",
+           "decode_ack"]
 
 log = logging.getLogger(__name__)
 
@@ -72,6 +75,14 @@ def decode_ack(frames: list[bytes]) -> dict:
     return ack
 
 
+class CurveClientConfig(BaseModel):
+    """The robot's CURVE keys (``edge keys``); paths relative to the daemon config's folder."""
+
+    model_config = ConfigDict(extra="forbid")
+    secret_key: str = Field(description="this robot's secret key file (NAME.key_secret, mode 0600)")
+    server_key: str = Field(description="the base's public key file (BASE.key): the only server this robot talks to")
+
+
 class ForwarderConfig(BaseModel):
     """Transport parameters (robot side)."""
 
@@ -84,24 +95,52 @@ class ForwarderConfig(BaseModel):
     reconnect_ivl_max_s: float = Field(5.0, gt=0, description="ZeroMQ reconnect back-off ceiling")
     heartbeat_ivl_s: float = Field(1.0, gt=0, description="ZMTP heartbeat interval")
     heartbeat_timeout_s: float = Field(4.0, gt=0, description="peer declared dead after this without traffic")
+    budget_bytes_per_s: float | None = Field(None, gt=0, description="the link budget S_b (null: none)")
+    budget_window_s: float = Field(60.0, gt=0, description="every window this long carries at most budget x window "
+                                                            "bytes (the burst allowance)")
+    curve: CurveClientConfig | None = Field(None, description="CURVE keys (null: plain text, for a lab)")
 
 
 class Forwarder:
     """One thread, one DEALER socket: delivers the outbox's pending reports (see module doc)."""
 
-    def __init__(self, outbox_path, config: ForwarderConfig | None = None, name: str = "forwarder"):
+    def __init__(self, outbox_path, config: ForwarderConfig | None = None, name: str = "forwarder", *,
+                 base_dir=None):
+        """``base_dir``: the folder that relative key paths of ``config.curve`` are relative to
+        (the daemon config's folder; default the working directory). Key files are read here, so
+        a bad one is a one-line error before anything starts."""
         self.outbox_path = Path(outbox_path)
-        self.config = config or ForwarderConfig()
+        self.config = cfg = config or ForwarderConfig()
         self._stop = threading.Event()
-        self._flush = False
         self._wake = threading.Event()
         self._thread: threading.Thread | None = None
         self._name = name
         self.error: BaseException | None = None
         self.link_up = False
-        self.stats = {k: 0 for k in ("sent", "acked", "duplicates", "stale", "refused", "resets", "send_blocked", "bad_acks")}
+        self.stats = {k: 0 for k in ("sent", "bytes_sent", "acked", "duplicates", "stale", "refused", "resets",
+                                     "send_blocked", "bad_acks", "budget_waits", "over_budget")}
         self._lock = threading.Lock()
         self._pending_count = -1  # unknown until the thread has looked
+        self._flush_gen = 0  # stop() asks for a look that began after it was called ...
+        self._seen_gen = 0  # ... and the thread says which request its last look began after
+        self._over_budget: set[tuple[str, int]] = set()
+        self.sends: collections.deque[tuple[float, int]] = collections.deque(maxlen=100_000)  # (monotonic s, bytes)
+        self.budget = LinkBudget(cfg.budget_bytes_per_s, cfg.budget_window_s) if cfg.budget_bytes_per_s else None
+        self._keys = None
+        if cfg.curve is not None:
+            from edge import linkauth
+
+            base = Path(base_dir) if base_dir is not None else Path.cwd()
+
+            def at(p):
+                q = Path(p).expanduser()
+                return q if q.is_absolute() else base / q
+
+            pub, sec = linkauth.load_secret(at(cfg.curve.secret_key))
+            self._keys = (pub, sec, linkauth.load_public(at(cfg.curve.server_key)))
+        else:
+            log.warning("forwarder: plain text to %s (no transport.curve): fine in a lab, not on a robot "
+                        "(edge keys; docs/pipeline.md, Transport)", cfg.endpoint)
 
     # ------------------------------------------------------------------------- lifecycle
     def start(self) -> "Forwarder":
@@ -117,13 +156,22 @@ class Forwarder:
 
     def stop(self, flush_timeout_s: float = 0.0) -> bool:
         """Stop the thread; first keep delivering for up to ``flush_timeout_s`` until nothing is
-        pending. Returns True when nothing was left pending."""
+        pending. Returns True when nothing was left pending.
+
+        "Nothing pending" is judged only from a look at the outbox that the thread began after
+        this call, so a report committed just before it (the daemon's final forced reports) is
+        delivered, not missed by a count taken before its commit."""
         if self._thread is None:
             return True
         if flush_timeout_s > 0:
+            with self._lock:
+                self._flush_gen += 1
+                want = self._flush_gen
             deadline = time.monotonic() + flush_timeout_s
             while time.monotonic() < deadline and self._thread.is_alive():
-                if self.pending_count == 0:
+                with self._lock:
+                    done = self._seen_gen >= want and self._pending_count == 0
+                if done:
                     break
                 self._wake.set()
                 time.sleep(0.05)
@@ -160,6 +208,8 @@ class Forwarder:
         s.setsockopt(zmq.RECONNECT_IVL_MAX, int(cfg.reconnect_ivl_max_s * 1000))
         s.setsockopt(zmq.HEARTBEAT_IVL, int(cfg.heartbeat_ivl_s * 1000))
         s.setsockopt(zmq.HEARTBEAT_TIMEOUT, int(cfg.heartbeat_timeout_s * 1000))
+        if self._keys is not None:
+            s.curve_publickey, s.curve_secretkey, s.curve_serverkey = self._keys
         s.connect(cfg.endpoint)
         return s
 
@@ -172,14 +222,17 @@ class Forwarder:
         try:
             while not self._stop.is_set():
                 now = time.monotonic()
-                # 1. fill the window, highest priority first
-                refs = outbox.pending(limit=cfg.window + len(in_flight))
+                # 1. fill the window, highest priority first (within the budget)
+                refs = outbox.pending(limit=cfg.window + len(in_flight) + len(self._over_budget))
                 with self._lock:
-                    self._pending_count = outbox.pending_count()
+                    gen = self._flush_gen
+                n_pending = outbox.pending_count()
+                with self._lock:
+                    self._pending_count, self._seen_gen = n_pending, gen
                 for ref in refs:
                     if len(in_flight) >= cfg.window:
                         break
-                    if ref.key in in_flight:
+                    if ref.key in in_flight or ref.key in self._over_budget:
                         continue
                     try:
                         report = outbox.get(ref.object_id, ref.version)
@@ -187,15 +240,33 @@ class Forwarder:
                         log.error("forwarder: cannot load %s v%d (%s); marked refused", ref.object_id, ref.version, exc)
                         outbox.mark_refused(ref.object_id, ref.version, f"unreadable in outbox: {exc}")
                         continue
+                    frames = encode_report(report)
+                    nbytes = sum(len(f) for f in frames)
+                    if self.budget is not None and not self.budget.allows(nbytes):
+                        if not self.budget.fits_ever(nbytes):
+                            self._over_budget.add(ref.key)
+                            self.stats["over_budget"] += 1
+                            log.error("forwarder: %s v%d is %d bytes, more than the link budget allows in %.0f s "
+                                      "(%d bytes): it stays pending; raise transport.budget_bytes_per_s or "
+                                      "budget_window_s, or send fewer/smaller images (filters.comms)",
+                                      ref.object_id, ref.version, nbytes, self.budget.window_s, self.budget.capacity)
+                            continue
+                        self.stats["budget_waits"] += 1
+                        break  # it waits for the budget, and everything of lower priority behind it
                     try:
-                        sock.send_multipart(encode_report(report), flags=zmq.NOBLOCK, copy=False)
+                        sock.send_multipart(frames, flags=zmq.NOBLOCK, copy=False)
                     except zmq.Again:  # no connection (ZMQ_IMMEDIATE): the link is down, keep it pending
                         self.stats["send_blocked"] += 1
                         self.link_up = False
                         break
+                    t_sent = time.monotonic()
+                    if self.budget is not None:
+                        self.budget.record(nbytes, t_sent)
+                    self.sends.append((t_sent, nbytes))
                     in_flight[ref.key] = now
                     outbox.note_attempt(ref.object_id, ref.version)
                     self.stats["sent"] += 1
+                    self.stats["bytes_sent"] += nbytes
                 # 2. acknowledgements (or, with nothing in flight, wait for a new report)
                 if in_flight:
                     if sock.poll(int(cfg.poll_interval_s * 1000), zmq.POLLIN):
@@ -247,153 +318,3 @@ class Forwarder:
             self.stats["duplicates"] += 1
         elif status == "stale":
             self.stats["stale"] += 1
-
-
-# ------------------------------------------------------------------------------- receiver
-class Receiver:
-    """The base-station side: a ROUTER that stores reports and acknowledges them (module doc)."""
-
-    def __init__(self, bind: str, out_dir, max_message_bytes: int = 16 << 20):
-        self.bind = bind
-        self.out_dir = Path(out_dir)
-        try:
-            self.out_dir.mkdir(parents=True, exist_ok=True)
-            probe = self.out_dir / ".write-probe"
-            probe.write_bytes(b"")
-            probe.unlink()
-        except OSError as exc:
-            raise UserError(f"receiver --out {self.out_dir}: not writable ({exc.strerror}); choose a writable directory") from None
-        self.stats = {k: 0 for k in ("messages", "stored", "duplicate", "stale", "malformed", "write_failed", "bytes")}
-        self.latest: dict[tuple[str, str], int] = {}
-        self._load_existing()
-        self._ctx = zmq.Context()
-        self._sock = self._ctx.socket(zmq.ROUTER)
-        self._sock.setsockopt(zmq.LINGER, 0)
-        self._sock.setsockopt(zmq.MAXMSGSIZE, int(max_message_bytes))
-        self._sock.setsockopt(zmq.HEARTBEAT_IVL, 1000)
-        self._sock.setsockopt(zmq.HEARTBEAT_TIMEOUT, 4000)
-        try:
-            self._sock.bind(bind)
-        except zmq.ZMQError as exc:
-            self._sock.close(linger=0)
-            self._ctx.term()
-            raise UserError(f"receiver --bind {bind}: {exc}; give a free endpoint such as tcp://127.0.0.1:5599") from None
-        self._log = open(self.out_dir / "received.jsonl", "a", encoding="utf-8")
-
-    def _load_existing(self):
-        for robot_dir in self.out_dir.iterdir():
-            if not robot_dir.is_dir() or not ID_RE.match(robot_dir.name):
-                continue
-            for p in robot_dir.glob(".*.tmp"):  # a crash mid-write leaves only temp files
-                p.unlink(missing_ok=True)
-            for p in robot_dir.glob("*.json"):
-                try:
-                    h = json.loads(p.read_text())
-                    self.latest[(h["robot_id"], h["object_id"])] = int(h["version"])
-                except (OSError, ValueError, KeyError, TypeError):
-                    log.warning("receiver: ignoring unreadable %s", p)
-
-    # --------------------------------------------------------------------------- serving
-    def serve(self, stop: threading.Event | None = None, duration_s: float | None = None) -> None:
-        """Handle messages until ``stop`` is set or ``duration_s`` passes."""
-        stop = stop or threading.Event()
-        deadline = None if not duration_s else time.monotonic() + duration_s
-        while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
-            self.poll_once(100)
-
-    def poll_once(self, timeout_ms: int = 100) -> int:
-        """Handle the messages available within ``timeout_ms``; returns how many."""
-        n = 0
-        if not self._sock.poll(timeout_ms, zmq.POLLIN):
-            return 0
-        while True:
-            try:
-                frames = self._sock.recv_multipart(flags=zmq.NOBLOCK)
-            except zmq.Again:
-                return n
-            n += 1
-            self._handle(frames)
-
-    def _reply(self, ident: bytes, body: dict):
-        try:
-            self._sock.send_multipart([ident, ACK_MAGIC, json.dumps(body).encode()], flags=zmq.NOBLOCK)
-        except zmq.ZMQError as exc:  # peer gone or its queue full: it will resend
-            log.debug("receiver: could not acknowledge (%s)", exc)
-
-    def _handle(self, frames: list[bytes]):
-        self.stats["messages"] += 1
-        ident, body = frames[0], frames[1:]
-        size = sum(len(f) for f in body)
-        key = {"robot_id": None, "object_id": None, "version": None}
-        try:
-            if len(body) < 2 or body[0] != REPORT_MAGIC:
-                raise ValueError("not an EARLAP-REPORT/1 message")
-            header = json.loads(body[1])
-            if isinstance(header, dict):  # echo the key back when it is plain (for the sender's bookkeeping)
-                key = {k: (v if isinstance(v, (str, int)) and len(str(v)) <= 100 else None)
-                       for k, v in ((k, header.get(k)) for k in key)}
-            report = Report.from_parts(header, list(body[2:]))
-        except Exception as exc:  # anything a sender can put in a message: refuse it, never die
-            self.stats["malformed"] += 1
-            reason = str(exc)[:300]
-            log.warning("receiver: refused a malformed message (%d bytes): %s", size, reason)
-            self._record(key, "refused", size, reason)
-            self._reply(ident, {**key, "status": "refused", "reason": reason})
-            return
-        k = (report.robot_id, report.object_id)
-        have = self.latest.get(k, 0)
-        if report.version == have:
-            status = "duplicate"
-        elif report.version < have:
-            status = "stale"
-        else:
-            try:
-                self._store(report)
-            except OSError as exc:  # disk full, permissions: no ack, the robot will resend
-                self.stats["write_failed"] += 1
-                log.error("receiver: could not store %s v%d: %s", report.object_id, report.version, exc)
-                return
-            self.latest[k] = report.version
-            status = "stored"
-            self.stats["bytes"] += size
-            log.info("receiver: stored %s/%s v%d (%s, %d obs, g_R %.3f, %d images, %d bytes)",
-                     report.robot_id, report.object_id, report.version, report.label_name, report.n_obs,
-                     report.g_R, len(report.images), size)
-        self.stats[status] += 1
-        self._record({"robot_id": report.robot_id, "object_id": report.object_id, "version": report.version}, status, size)
-        self._reply(ident, {"robot_id": report.robot_id, "object_id": report.object_id, "version": report.version,
-                            "status": status, "reason": ""})
-
-    def _store(self, report: Report):
-        d = self.out_dir / report.robot_id
-        if not d.is_dir():
-            d.mkdir()
-            fsync_dir(self.out_dir)
-        header = report.header()
-        header["received"] = time.time()
-        for i, (im, meta) in enumerate(zip(report.images, header["images"])):
-            name = f"{report.object_id}.v{report.version}.{i}.jpg"
-            atomic_write_bytes(d / name, im.jpeg)
-            meta["file"] = name
-        atomic_write_bytes(d / f"{report.object_id}.json", json.dumps(header, indent=1, sort_keys=True).encode())
-        fsync_dir(d)
-        old = re.compile(re.escape(report.object_id) + r"\.v(\d+)\.\d+\.jpg")
-        for p in d.glob(f"{report.object_id}.v*.jpg"):  # the previous versions' images
-            m = old.fullmatch(p.name)
-            if m and int(m.group(1)) != report.version:
-                p.unlink(missing_ok=True)
-
-    def _record(self, key: dict, status: str, size: int, reason: str = ""):
-        self._log.write(json.dumps({"time": time.time(), **key, "status": status, "bytes": size, "reason": reason}) + "\n")
-        self._log.flush()
-
-    def close(self):
-        self._sock.close(linger=0)
-        self._ctx.term()
-        self._log.close()
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()

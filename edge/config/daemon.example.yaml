@@ -177,6 +177,10 @@ transport:                      # the forwarder to the base station (edge receiv
   heartbeat_ivl_s: 1.0
   heartbeat_timeout_s: 4.0
   flush_timeout_s: 5.0          # at shutdown, keep delivering up to this long
+  budget_bytes_per_s: null      # the link budget S_b in bytes/s (null: none), e.g. 2000
+  budget_window_s: 60.0         # no window this long carries more than budget x window bytes
+  curve: null                   # only known robots (edge keys; null: plain text, warned at start):
+                                #   {secret_key: keys/ROBOT.key_secret, server_key: keys/base.key}
 
 metrics:                        # /metrics (Prometheus) and /health (JSON)
   enabled: true

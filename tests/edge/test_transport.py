@@ -1,4 +1,4 @@
-"""edge.transport + `edge receive`: acknowledged delivery, link outages, idempotence, bad messages."""
+"""edge.transport + edge.receiver + `edge receive`: acknowledged delivery, link outages, idempotence, bad messages."""
 
 import json
 import os
@@ -13,7 +13,8 @@ import pytest
 import zmq
 
 from edge.outbox import Outbox
-from edge.transport import ACK_MAGIC, REPORT_MAGIC, Forwarder, ForwarderConfig, Receiver, decode_ack, encode_report
+from edge.receiver import Receiver
+from edge.transport import ACK_MAGIC, REPORT_MAGIC, Forwarder, ForwarderConfig, decode_ack, encode_report
 
 sys.path.insert(0, os.path.dirname(__file__))
 from test_outbox import make_report  # noqa: E402
@@ -28,15 +29,15 @@ def free_port() -> int:
 
 
 def fast(endpoint, **kw):
-    return ForwarderConfig(endpoint=endpoint, poll_interval_s=0.05, reconnect_ivl_s=0.05, reconnect_ivl_max_s=0.2,
-                           heartbeat_ivl_s=0.2, heartbeat_timeout_s=1.0, **kw)
+    return ForwarderConfig(**{"endpoint": endpoint, "poll_interval_s": 0.05, "reconnect_ivl_s": 0.05,
+                              "reconnect_ivl_max_s": 0.2, "heartbeat_ivl_s": 0.2, "heartbeat_timeout_s": 1.0, **kw})
 
 
 class RunningReceiver:
     """A Receiver serving in a thread."""
 
-    def __init__(self, endpoint, out):
-        self.rx = Receiver(endpoint, out)
+    def __init__(self, endpoint, out, **kw):
+        self.rx = Receiver(endpoint, out, **kw)
         self.stop = threading.Event()
         self.thread = threading.Thread(target=self.rx.serve, args=(self.stop,), daemon=True)
         self.thread.start()
