@@ -15,7 +15,7 @@ import models
 from earlap.errors import UserError
 from models import common
 from models import config as cfgmod
-from models.checkpoint import read_payload
+from models.payload import read_payload
 from models.info import count_macs, format_info, model_info
 
 FIX = pathlib.Path(__file__).resolve().parents[1] / "fixtures" / "upstream"

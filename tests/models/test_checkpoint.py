@@ -18,7 +18,8 @@ from torch import nn
 import models
 from earlap.errors import UserError
 from models import common
-from models.checkpoint import CKPT_FORMAT, Inert, read_payload
+from models.checkpoint import CKPT_FORMAT
+from models.payload import Inert, read_payload
 
 FIX = pathlib.Path(__file__).resolve().parents[1] / "fixtures" / "upstream"
 UPSTREAM = ["p5_train", "p6_stripped"]

@@ -20,7 +20,7 @@ from torch import nn
 
 import models
 from models import distributed as dd
-from models.checkpoint import read_payload
+from models.payload import read_payload
 from models.cli import main as cli
 from models.data import BatchLoader, YoloDataset, load_data_config
 from models.train import Hyp, add_arguments, module_argv, train
