@@ -9,7 +9,8 @@ import pytest
 
 from calib import load_rig, read_scan, save_rig
 from earlap.errors import UserError
-from calib.io import parse_rig, read_kalibr_camchain, read_ros_camera_info, rig_to_yaml
+from calib.camera_files import read_kalibr_camchain, read_ros_camera_info
+from calib.io import parse_rig, rig_to_yaml
 from calib.rig import R_BASE_OPTICAL_FORWARD, invert_transform, rpy_deg_to_matrix
 
 ROOT = pathlib.Path(__file__).resolve().parents[2]
