@@ -7,12 +7,12 @@ It runs ``python -m edge.demo --duration S`` in a child process (exactly the dem
 process, its own threads), reads the ``summary.json`` it wrote and stores it, with the command and
 the machine (:mod:`bench.machine`), as ``bench/results/<machine-id>/demo.json`` (atomically; a
 failed demo writes nothing). ``edge-bench readme`` renders every machine's ``demo.json`` into the
-README's demo block.
+README's demo block. The library call is ``run(DemoOptions(duration=..., mode=..., out=...))``
+(:mod:`bench.options`).
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import subprocess
 import sys
@@ -21,16 +21,10 @@ import time
 from datetime import datetime, timezone
 from pathlib import Path
 
+from bench.options import DemoOptions
 from earlap.errors import UserError
 
 SCHEMA = "earlap-demo-result"
-
-
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--duration", type=float, default=60.0, metavar="S", help="seconds of demo (default 60, as make demo)")
-    p.add_argument("--mode", choices=["strict", "best-effort"], default=None,
-                   help="pass --mode to the demo (default: none, as make demo: strict, best-effort only if strict refuses)")
-    p.add_argument("--out", metavar="DIR", help="results folder (default bench/results/<machine-id>/)")
 
 
 def record(summary: dict, command: list[str], machine: dict, wall_s: float) -> dict:
@@ -39,19 +33,17 @@ def record(summary: dict, command: list[str], machine: dict, wall_s: float) -> d
             "command": " ".join(command), "wall_s": round(wall_s, 1), "machine": machine, "summary": summary}
 
 
-def run(args) -> int:
+def run(opts: DemoOptions) -> int:
+    """Run the demo as ``opts`` asks and record its summary (nothing when the demo fails)."""
     from bench.machine import machine_id, machine_info
     from earlap.atomic import atomic_write_text
 
-    if not (args.duration > 0):
-        raise UserError(f"--duration {args.duration}: must be a positive number of seconds")
     m = machine_info()
-    out_dir = Path(args.out) if args.out else Path(__file__).resolve().parent / "results" / machine_id(m)
+    out_dir = opts.out or Path(__file__).resolve().parent / "results" / machine_id(m)
     with tempfile.TemporaryDirectory(prefix="edge-bench-demo-") as td:
-        cmd = [sys.executable, "-m", "edge.demo", "--duration", f"{args.duration:g}", "--out", td]
-        if args.mode:
-            cmd += ["--mode", args.mode]
-        shown = ["python", "-m", "edge.demo", "--duration", f"{args.duration:g}"] + (["--mode", args.mode] if args.mode else [])
+        demo = ["--duration", f"{opts.duration:g}"] + (["--mode", opts.mode] if opts.mode else [])
+        cmd = [sys.executable, "-m", "edge.demo", *demo, "--out", td]
+        shown = ["python", "-m", "edge.demo", *demo]
         t0 = time.monotonic()
         proc = subprocess.run(cmd, check=False)
         wall = time.monotonic() - t0

@@ -15,11 +15,12 @@ Why these two knobs: gtsam's Python binding holds the GIL for a whole optimizati
 inference thread cannot hand over its result meanwhile), and a camera's gap is the scheduling
 period plus the change of the detector's latency from one of its runs to the next, which on a
 loaded 2-core machine varies by more than the 20 ms the bar allows beyond the period.
+
+The library call is ``run(JitterOptions(duration=..., repeats=..., variants=...))`` (:mod:`bench.options`).
 """
 
 from __future__ import annotations
 
-import argparse
 import logging
 import time
 from datetime import datetime, timezone
@@ -27,33 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from earlap.errors import UserError
-
-DEFAULT_VARIANTS = "inline:0.02,process:0.02,process:0.06"
-
-
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--duration", type=float, default=40.0, metavar="S", help="seconds per run (default 40)")
-    p.add_argument("--repeats", type=int, default=2, metavar="N", help="runs of each variant (default 2)")
-    p.add_argument("--variants", default=DEFAULT_VARIANTS, metavar="LIST",
-                   help=f"comma list of SOLVER:HEADROOM (SOLVER inline|process) (default {DEFAULT_VARIANTS})")
-    p.add_argument("--out", metavar="DIR", help="results folder (default bench/results/<machine-id>/)")
-
-
-def parse_variants(text: str) -> list[tuple[str, float]]:
-    out = []
-    for item in [t.strip() for t in text.split(",") if t.strip()]:
-        solver, _, hr = item.partition(":")
-        try:
-            h = float(hr)
-        except ValueError:
-            raise UserError(f"--variants {text!r}: {item!r} is not SOLVER:HEADROOM (e.g. process:0.06)") from None
-        if solver not in ("inline", "process") or not 0 <= h <= 0.5:
-            raise UserError(f"--variants {text!r}: {item!r}: SOLVER is inline or process, HEADROOM within 0..0.5")
-        out.append((solver, h))
-    if not out:
-        raise UserError("--variants: give at least one SOLVER:HEADROOM")
-    return out
+from bench.options import JitterOptions
 
 
 def _pct(a, q):
@@ -131,23 +106,21 @@ def table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def run(args) -> int:
+def run(opts: JitterOptions) -> int:
+    """Every variant of ``opts`` ``opts.repeats`` times, interleaved; writes jitter.json."""
     import tempfile
 
     from bench.machine import machine_id, machine_info
     from earlap.atomic import atomic_write_json
 
-    variants = parse_variants(args.variants)
-    if not args.duration > 0 or args.repeats < 1:
-        raise UserError("--duration must be > 0 and --repeats >= 1")
     logging.getLogger("edge").setLevel(logging.WARNING)
     m = machine_info()
-    out_dir = Path(args.out) if args.out else Path(__file__).resolve().parent / "results" / machine_id(m)
+    out_dir = opts.out or Path(__file__).resolve().parent / "results" / machine_id(m)
     rows = []
     with tempfile.TemporaryDirectory(prefix="edge-bench-jitter-") as td:
-        for k in range(args.repeats):
-            for i, (solver, hr) in enumerate(variants):
-                r = run_once(solver, hr, args.duration, Path(td) / f"{k}-{i}")
+        for k in range(opts.repeats):
+            for i, (solver, hr) in enumerate(opts.variants):
+                r = run_once(solver, hr, opts.duration, Path(td) / f"{k}-{i}")
                 r["repeat"] = k
                 rows.append(r)
                 if r.get("infeasible"):
@@ -156,7 +129,7 @@ def run(args) -> int:
                 print(f"{solver}:{hr:g} repeat {k}: largest gap {r['largest_gap_ms']:.1f} ms, runs p99 {r['run_ms']['p99']} ms, "
                       f"f3 max {r['f3_update_ms']['max']} ms", flush=True)
     result = {"schema": "earlap-jitter", "version": 1, "created_utc": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-              "command": f"edge-bench jitter --duration {args.duration:g} --repeats {args.repeats} --variants {args.variants}",
+              "command": f"edge-bench jitter --duration {opts.duration:g} --repeats {opts.repeats} --variants {opts.variants_text}",
               "machine": m, "rows": rows}
     out_dir.mkdir(parents=True, exist_ok=True)
     atomic_write_json(out_dir / "jitter.json", result)

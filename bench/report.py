@@ -7,32 +7,29 @@ detector stages, bundles, hot path, end to end, feasibility, run-to-run spread),
 (the same numbers and every raw sample), the PNG plots (:mod:`bench.plots`) and
 ``README-section.md`` (:func:`readme_section`: the short version for the project README, links
 relative to the README's folder). The tables and sentences live in :mod:`bench.tables`, the
-plots in :mod:`bench.plots`; the names callers imported from here before that split are re-exported.
-Here too: the README block (:func:`update_readme`) and ``edge-bench readme``.
+README block and ``edge-bench readme`` in :mod:`bench.readme`; the names callers imported from here
+before that split are re-exported.
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 from pathlib import Path
 
 from bench.plots import accuracy_points, plot_accuracy, plot_e2e, plot_stages
+from bench.readme import BEGIN, END, default_results_dir, replace_block, run, update_readme
 from bench.tables import (by_model, e2e_tables, feasibility_table, fmt, headline, hotpath_table, isa_line, md_table,
                           peaks_table, pick_sentence, picks_table, size_text, stage_table)
 from earlap.atomic import atomic_write_bytes, atomic_write_text
-from earlap.errors import UserError
 
 __all__ = [
     "BEGIN", "END", "OUTPUT_FILES", "atomic_write_bytes", "atomic_write_text", "fmt", "md_table", "render_markdown",
     "readme_section", "replace_block", "update_readme", "plot_stages", "plot_accuracy", "plot_e2e", "accuracy_points",
     "write_outputs", "stage_table", "feasibility_table", "hotpath_table", "e2e_tables", "picks_table", "pick_sentence",
-    "peaks_table", "headline", "isa_line", "default_results_dir", "add_arguments", "run",
+    "peaks_table", "headline", "isa_line", "default_results_dir", "run",
 ]
 
-BEGIN = "<!-- bench:begin -->"
-END = "<!-- bench:end -->"
 OUTPUT_FILES = ("results.md", "results.json", "README-section.md", "latency_stages.png", "accuracy_latency.png", "e2e_rate_gap.png")
 
 
@@ -217,82 +214,3 @@ def _json_default(v):
     if isinstance(v, Path):
         return str(v)
     return str(v)
-
-
-# ---------------------------------------------------------------------------------------------- README
-
-
-def replace_block(text: str, block: str, where: str = "README.md") -> str:
-    """``text`` with everything between the bench markers replaced by ``block``."""
-    from bench.blocks import replace_named_block
-
-    return replace_named_block(text, "bench", block, where)
-
-
-def update_readme(readme: str | os.PathLike, block: str) -> None:
-    """Rewrite the marked block of ``readme`` atomically (nothing changes on an error)."""
-    p = Path(readme)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise UserError(f"--readme {p}: no such file") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise UserError(f"--readme {p}: cannot read it ({exc})") from None
-    new = replace_block(text, block, str(p))
-    if new != text:
-        atomic_write_text(p, new)
-
-
-# ---------------------------------------------------------------------------------------------- command
-
-
-def default_results_dir() -> Path:
-    from bench.machine import machine_info
-
-    return Path(__file__).resolve().parent / "results" / machine_info()["machine_id"]
-
-
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--results", metavar="DIR", help="a results folder of edge-bench run (default: bench/results/<this machine's id>)")
-    p.add_argument("--readme", metavar="FILE", default=None,
-                   help=f"the README whose '{BEGIN}' ... '{END}' block is rewritten (default: the project's README.md)")
-
-
-def run(args) -> int:
-    """Rewrite the README's generated blocks: the benchmarks (from --results, default this machine's
-    results; left as they are when this machine has none and no --results is given), the demo
-    bundle's ladder and every machine's demo run (bench.blocks)."""
-    from bench.blocks import readme_blocks, update_blocks
-
-    readme = Path(args.readme) if args.readme else Path(__file__).resolve().parents[1] / "README.md"
-    if args.results:
-        dirs = [Path(args.results)]
-        if not (dirs[0] / "results.json").is_file():
-            raise UserError(f"--results {dirs[0]}: no results.json there; run 'edge-bench run' first (or give another folder)")
-    else:  # every machine's full run, newest first: the README states its figures per machine
-        dirs = [p.parent for p in sorted(default_results_dir().parent.glob("*/results.json"))]
-    sections = []
-    for d in dirs:
-        rj = d / "results.json"
-        try:
-            results = json.loads(rj.read_text())
-        except (OSError, json.JSONDecodeError) as exc:
-            raise UserError(f"{rj}: not readable JSON ({exc}); rerun 'edge-bench run'") from None
-        sections.append((results.get("created_utc", ""), readme_section(results, d, readme.parent)))
-    if sections:
-        sections.sort(key=lambda t: t[0], reverse=True)
-        update_readme(readme, "\n".join(text for _, text in sections))
-        print(f"updated the bench block of {readme} from {len(sections)} machine(s)")
-    else:
-        print(f"no benchmark results under {default_results_dir().parent}: the bench block is left as it is")
-    if not readme.is_file():
-        raise UserError(f"--readme {readme}: no such file")
-    changed = update_blocks(readme, readme_blocks(readme))
-    print(f"{'updated' if changed else 'checked'} the ladder and demo blocks of {readme}")
-    if not args.readme:  # the project's own docs too (a --readme elsewhere is another tree's)
-        from bench.blocks import DOCS_BLOCKS, ROOT
-
-        for rel, blocks in DOCS_BLOCKS.items():
-            changed = update_blocks(ROOT / rel, blocks())
-            print(f"{'updated' if changed else 'checked'} the generated blocks of {rel}")
-    return 0

@@ -262,13 +262,14 @@ def test_feasibility_and_e2e_run_the_form_the_detector_would():
 
 
 def test_jitter_variants_parse_and_refuse():
-    from bench.jitter import parse_variants, table
-    from earlap.errors import UserError
+    from bench.jitter import table
+    from bench.options import JitterOptions
+    from earlap.errors import OptionError
 
-    assert parse_variants("inline:0.02, process:0.06") == [("inline", 0.02), ("process", 0.06)]
+    assert JitterOptions(variants="inline:0.02, process:0.06").variants == [("inline", 0.02), ("process", 0.06)]
     for bad in ("gpu:0.02", "process:x", "process:0.9", ""):
-        with pytest.raises(UserError):
-            parse_variants(bad)
+        with pytest.raises(OptionError, match="^variants"):
+            JitterOptions(variants=bad)
     row = {"solver": "process", "headroom": 0.06, "graph": "g", "run_ms": {"median": 21.0, "p95": 30.0, "p99": 35.0, "max": 41.0},
            "f3_update_ms": {"p99": 5.0, "max": 9.0}, "largest_gap_ms": 204.5, "min_rate_hz": 5.3, "deadline_misses": 0}
     assert "| process | 0.06 | g | 21.0 / 30.0 / 35.0 / 41.0 | 5.0 / 9.0 | 204.5 | 5.30 | 0 |" in table([row])

@@ -1,7 +1,6 @@
-"""Table generation, outputs, the README block, machine info, the peak kernels and the command's
-argument checks of edge-bench, on small inputs."""
+"""Table generation, outputs, the README block and its command, machine info and the peak kernels
+of edge-bench, on small inputs (its options and flags: test_options.py)."""
 
-import argparse
 import json
 
 import cv2
@@ -9,9 +8,11 @@ import numpy as np
 import pytest
 
 from bench import report
+from bench.options import ReadmeOptions
+from bench.readme import run as readme_command
 from bench.machine import machine_id, machine_info, parse_cpuinfo, parse_meminfo
 from bench.stages import BuiltGraph, stage_rows
-from earlap.errors import UserError
+from earlap.errors import OptionError, UserError
 
 # ---------------------------------------------------------------------------------------------- tables
 
@@ -171,11 +172,12 @@ def test_readme_command(tmp_path):
     report.write_outputs(_results(tmp_path), res_dir, tmp_path)
     readme = tmp_path / "README.md"
     readme.write_text("# x\n<!-- bench:begin -->\n<!-- bench:end -->\nend\n")
-    assert report.run(argparse.Namespace(results=str(res_dir), readme=str(readme))) == 0
+    assert readme_command(ReadmeOptions(results=res_dir, readme=readme)) == 0
     text = readme.read_text()
     assert "bench/results/m/results.md" in text and text.endswith("<!-- bench:end -->\nend\n")
-    with pytest.raises(UserError, match="no results.json"):
-        report.run(argparse.Namespace(results=str(tmp_path), readme=str(readme)))
+    with pytest.raises(OptionError, match="no results.json"):
+        readme_command(ReadmeOptions(results=str(tmp_path), readme=str(readme)))
+    assert report.run is readme_command  # the name callers imported from bench.report before the split
 
 
 # ---------------------------------------------------------------------------------------------- machine
@@ -312,73 +314,3 @@ def test_7bit_weights_compute_full_range_activations_exactly_on_any_cpu():
         assert np.abs(y - ref).max() <= 1
     with pytest.raises(ValueError):
         conv_graph(k, "int8", w_max=200)
-
-
-# ---------------------------------------------------------------------------------------------- the command's checks
-
-
-def _args(*argv):
-    from bench import suite
-
-    p = argparse.ArgumentParser()
-    suite.add_arguments(p)
-    return p.parse_args(list(argv))
-
-
-def test_parse_threads_batch_sizes():
-    from bench.suite import parse_ints, parse_sizes, parse_threads
-
-    assert parse_threads("1,2,all", 2) == ([1, 2], {"1": "1", "2": "2 (all)"})
-    assert parse_threads("all,1", 8) == ([1, 8], {"8": "8 (all)", "1": "1"})
-    assert parse_ints("5,1,5", "--batch") == [1, 5]
-    assert parse_sizes("640x384, 1280X768") == [(640, 384), (1280, 768)]
-    for bad in ("0", "two", ""):
-        with pytest.raises(UserError):
-            parse_threads(bad, 2)
-    for bad in ("640", "640x", "0x384", ","):
-        with pytest.raises(UserError):
-            parse_sizes(bad)
-
-
-def test_settings_presets_and_overrides():
-    from bench.suite import settings_from
-
-    q = settings_from(_args("--quick"), 2)
-    assert q["mode"] == "quick" and q["models"] == ["yolov5n"] and q["batch"] == [1] and q["threads"] == [1, 2]
-    f = settings_from(_args("--batch", "1,5", "--threads", "2", "--parts", "stages"), 4)
-    assert f["mode"] == "full" and f["models"][0] == "yolov5m6" and f["batch"] == [1, 5] and f["threads"] == [2]
-    from bench.stages import STAGES
-
-    assert f["parts"] == ["stages"] and f["stages"] == list(STAGES)
-    assert "int8-cpu-rr-img" in q["stages"]  # the quick look exercises the form exact on CPUs without VNNI
-
-
-@pytest.mark.parametrize("argv,match", [
-    (["--parts", "stages,bogus"], "--parts"),
-    (["--stages", "fp32-silu,fp64"], "--stages"),
-    (["--threads", "0"], "--threads"),
-    (["--batch", "1,x"], "--batch"),
-    (["--prune-size", "1.0"], "--prune-size"),
-    (["--budget", "-1"], "--budget"),
-    (["--min-runs", "5", "--max-runs", "2"], "--max-runs"),
-    (["--weights", "/nonexistent/w.pt"], "--weights"),
-    (["--bundle", "/nonexistent"], "--bundle"),
-    (["--readme", "/nonexistent/README.md"], "--readme"),
-])
-def test_bad_arguments_fail_before_any_work(argv, match):
-    from bench.suite import settings_from
-
-    with pytest.raises(UserError, match=match):
-        settings_from(_args(*argv), 2)
-
-
-def test_bad_model_or_size_fails_before_any_work():
-    from bench.suite import check_models, settings_from
-
-    with pytest.raises(UserError, match="unknown model"):
-        check_models(settings_from(_args("--models", "yolov9z", "--parts", "stages"), 2))
-    with pytest.raises(UserError, match="1000x768"):
-        check_models(settings_from(_args("--models", "yolov5n", "--imgsz", "1000", "768", "--parts", "stages"), 2))
-    with pytest.raises(UserError, match="640x400"):
-        check_models(settings_from(_args("--feasibility-models", "yolov5n6", "--feasibility-sizes", "640x400",
-                                         "--parts", "feasibility"), 2))
