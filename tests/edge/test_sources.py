@@ -34,7 +34,8 @@ from edge.sources import (
 from edge.types import FrameError
 from edge.sources.folder import read_timestamps, stamp_from_name
 from edge.sources.opencv import classify_uri
-from sim.source import SyntheticRunner, SyntheticSource, cache_key
+from sim.rendercache import cache_key
+from sim.source import SyntheticRunner, SyntheticSource
 
 sys.path.insert(0, str(Path(__file__).parent))
 from _daemon_kit import small_rig  # noqa: E402
