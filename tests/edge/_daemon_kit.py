@@ -20,7 +20,7 @@ from calib import load_rig, save_rig
 from calib.rig import Camera, Lidar, Rig
 from edge.artifacts import NAMES
 from edge.bundle import file_entry, write_bundle_json
-from edge.detector import expected_anchor_count
+from edge.graphselect import expected_anchor_count
 
 ROOT = Path(__file__).resolve().parents[2]
 STRIDES = [8, 16, 32]

@@ -20,7 +20,8 @@ from onnx import TensorProto, helper, numpy_helper
 from earlap.errors import UserError
 from edge.backends.ort import TensorRTOptions, resolve_providers, session_options
 from edge.bundle import file_entry, write_bundle_json
-from edge.detector import Detector, expected_anchor_count
+from edge.detector import Detector
+from edge.graphselect import expected_anchor_count
 from edge.letterbox import letterbox_geometry
 from edge.postprocess import candidates, nms, postprocess
 from edge.preprocess import Preprocessor, hwc_to_chw_float
