@@ -155,3 +155,53 @@ def test_demo_bundle_detects_the_labelled_artifacts_in_int8_as_in_fp32():
     # the frame was chosen because the FP32 graph finds its artifacts; INT8 must find the same
     assert found["reference"] == set(range(len(gt)))
     assert found["cpu"] == found["reference"]
+
+
+def test_evaluation_scores_what_the_robots_detector_keeps():
+    """models.evaluate (the mAP of every accuracy table) and the robot's Detector, on the same
+    held-out frames through the same fp32 graph, give the same detections and the same mAP: the
+    evaluation runs the robot's decode, candidate cap and NMS (edge.postprocess), only with its
+    thresholds at the mAP floor instead of t_l."""
+    from edge.bundle import load_bundle
+    from edge.detector import Detector
+    from export.onnx_export import ort_session
+    from models.data import YoloDataset
+    from models.evaluate import predict_dataset, score
+
+    b = load_bundle(BUNDLE)
+    graphs = b.graphs_at((1280, 768))
+    key = next(k for k, g in graphs.items() if g.target == "reference")
+    floor, iou, max_det = 0.001, b.info.nms.iou, b.info.nms.max_det
+    files = [str(p) for p in [FRAME, *HELDOUT]]
+    ds = YoloDataset(files, len(b.names), (1280, 768), source="heldout")
+    sess = ort_session(b.path(graphs[key]), threads=1)
+    gts_e, dets_e, _ = predict_dataset(lambda x: np.concatenate([sess.run(None, {"images": im[None]})[0] for im in x]),
+                                       ds, batch=1, workers=1, conf=floor, iou=iou, max_det=max_det,
+                                       input_format="uint8_nhwc_bgr", progress=False)
+    ev = score(gts_e, dets_e, list(b.names), thresholds=False)
+    det = Detector(BUNDLE, target="reference", threads=1, thresholds=np.full(len(b.names), floor, np.float32),
+                   iou=iou, max_det=max_det, multi_label=True, warmup=False)
+    try:
+        gts, dets = [], []
+        for i, f in enumerate(files):
+            img = cv2.imread(f)
+            h, w = img.shape[:2]
+            lb = ds.labels[i]
+            gts.append(np.column_stack([lb[:, 0], (lb[:, 1] - lb[:, 3] / 2) * w, (lb[:, 2] - lb[:, 4] / 2) * h,
+                                        (lb[:, 1] + lb[:, 3] / 2) * w, (lb[:, 2] + lb[:, 4] / 2) * h]))
+            d = det.detect(img)[0]
+            dets.append(np.column_stack([d.boxes, d.scores, d.classes]).astype(np.float32))
+    finally:
+        det.close()
+    robot = score(gts, dets, list(b.names), thresholds=False)
+    assert sum(len(g) for g in gts) >= 30 and sum(len(d) for d in dets) >= 30
+    for ge, de, g, d in zip(gts_e, dets_e, gts, dets):  # the same detections, to float rounding of the
+        np.testing.assert_allclose(ge, g, atol=1e-3)      # letterbox's inverse (source pixels) ...
+        de, d = de[de[:, 4] >= 0.005], d[d[:, 4] >= 0.005]  # ... and of a score at the 0.001 floor
+        assert len(de) == len(d)
+        np.testing.assert_array_equal(de[:, 5], d[:, 5])
+        np.testing.assert_allclose(de[:, 4], d[:, 4], atol=1e-6)
+        np.testing.assert_allclose(de[:, :4], d[:, :4], atol=1e-2)
+    assert ev.map50 > 0.3  # the frames have artifacts the model finds: the comparison means something
+    # boxes agree to 0.01 px: mAP50 exactly, mAP50-95 (IoU steps of 0.05) to 1e-5
+    assert robot.map50 == pytest.approx(ev.map50, abs=1e-9) and robot.map == pytest.approx(ev.map, abs=1e-5)
