@@ -9,7 +9,7 @@ emulated, so it is refused.
 Data parallel: the processes are started by PyTorch's own launcher, ``torchrun`` (or
 :func:`launch`, which runs ``python -m torch.distributed.run --standalone``), which sets
 ``RANK``, ``WORLD_SIZE``, ``LOCAL_RANK`` and the rendezvous. :func:`setup` joins the process
-group (gloo on CPU, NCCL on CUDA); ``models.train`` wraps the model in
+group (gloo on CPU, NCCL on CUDA); ``models.train_loop`` wraps the model in
 ``DistributedDataParallel`` (whose constructor broadcasts rank 0's parameters and buffers, so
 all ranks start from identical weights) and shards each epoch with ``BatchLoader(rank=,
 world_size=)``.
