@@ -286,6 +286,11 @@ def test_ros_camera_info_message_echo_and_opencv_and_fisheye(tmp_path):
     ("K: [640.0, 0.0, 640.5,", "K: [-640.0, 0.0, 640.5,", "focal"),
     ("height: 800\n", "", "image_height: missing"),
     ("K: [640.0, 0.0, 640.5, 0.0, 639.0, 400.5, 0.0, 0.0, 1.0]", "K: [640.0, 0.0, 640.5]", "expected 9 numbers"),
+    ("D: [-0.05, 0.06, 0.0001, 0.0002, -0.02, 0.0, 0.0, 0.0]", "", "distortion_coefficients: missing"),
+    ("D: [-0.05, 0.06, 0.0001, 0.0002, -0.02, 0.0, 0.0, 0.0]", "D: [-0.05, 0.06, 0.0001, 0.0002, -0.02]",
+     "D: rational_polynomial has 8 coefficients, got 5"),
+    ("binning_x: 0", "binnig_x: 0", "binnig_x: unknown key; did you mean binning_x"),
+    ("P: [640.0, 0.0, 640.5, 0.0,", "P: [640.0, 0.0 640.5, 0.0,", "P\\[1\\]: not a number"),
 ])
 def test_ros_camera_info_rejects_what_it_cannot_model(tmp_path, old, new, expected):
     assert old in ROS_ECHO
@@ -293,6 +298,48 @@ def test_ros_camera_info_rejects_what_it_cannot_model(tmp_path, old, new, expect
     with pytest.raises(UserError, match=expected) as ei:
         read_ros_camera_info(path)
     assert "\n" not in str(ei.value) and str(path) in str(ei.value)
+
+
+def test_ros_camera_info_files_as_found_in_the_wild_are_refused_not_misread(tmp_path):
+    """A 1280x800 file whose distortion key is misspelt (distortion_coefficents) and whose
+    projection_matrix lost a comma (one entry reads "0. 0."): refused with file, line and key
+    instead of a rig with zero distortion."""
+    wild = ROS_CALIB.replace("distortion_coefficients:", "distortion_coefficents:")
+    path = write(tmp_path, wild, "wild.yaml")
+    with pytest.raises(UserError, match=r"wild.yaml:9: distortion_coefficents: unknown key; did you mean "
+                                        r"distortion_coefficients\?") as ei:
+        read_ros_camera_info(path)
+    assert "\n" not in str(ei.value)
+    comma = ROS_CALIB.replace("data: [641.27, 0.0, 639.61, 0.0, 0.0, 640.58", "data: [641.27, 0.0, 639.61, 0. 0., 640.58")
+    path = write(tmp_path, comma, "comma.yaml")
+    with pytest.raises(UserError, match=r"comma.yaml:\d+: projection_matrix.data\[3\]: not a number: '0. 0.'"):
+        read_ros_camera_info(path)
+    # plumb_bob with 4 coefficients (a model/count mismatch) and an unknown model are one line too
+    four = ROS_CALIB.replace("cols: 5\n  data: [-0.0553, 0.0647, -0.00047, 0.00061, -0.0208]",
+                             "cols: 4\n  data: [-0.0553, 0.0647, -0.00047, 0.00061]")
+    assert four != ROS_CALIB
+    with pytest.raises(UserError, match=r"four.yaml:9: distortion_coefficients: plumb_bob has 5 coefficients, got 4"):
+        read_ros_camera_info(write(tmp_path, four, "four.yaml"))
+    # what is optional warns: no distortion_model means plumb_bob
+    no_model = ROS_CALIB.replace("distortion_model: plumb_bob\n", "")
+    name, m = read_ros_camera_info(write(tmp_path, no_model, "nomodel.yaml"))
+    assert m.kind == "pinhole" and m.dist.size == 5
+
+
+def test_camera_info_model_is_the_check_for_files_and_messages():
+    from calib.camera_files import camera_info_model
+
+    K = [640.0, 0.0, 640.5, 0.0, 639.0, 400.5, 0.0, 0.0, 1.0]
+    m = camera_info_model(1280, 800, "plumb_bob", [0.1, -0.2, 0.001, 0.002, 0.05], K, "/front/camera_info")
+    assert (m.fx, m.cy) == (640.0, 400.5) and m.dist.tolist() == [0.1, -0.2, 0.001, 0.002, 0.05]
+    assert camera_info_model(848, 800, "equidistant", [0.01, 0, 0, 0], K, "x").kind == "fisheye"
+    for dm, d, expected in (("plumb_bob", [], "plumb_bob has 5 coefficients, got 0"),
+                            ("equidistant", [0.1] * 5, "equidistant has 4 coefficients, got 5"),
+                            ("fov", [0.1], "'fov' cannot be modelled"),
+                            ("plumb_bob", [float("nan")] * 5, "not finite")):
+        with pytest.raises(UserError, match=expected) as ei:
+            camera_info_model(1280, 800, dm, d, K, "/front/camera_info", key=lambda n: f"msg.{n}")
+        assert str(ei.value).startswith("/front/camera_info: msg.")
 
 
 # ---- Kalibr ------------------------------------------------------------------------------------
@@ -364,7 +411,8 @@ def test_kalibr_imucam_uses_imu_as_reference(tmp_path):
     ("[-0.28340811, 0.07395907, 0.00019359, 1.76187114e-05]", "[-0.28340811, 0.07395907]", "radtan needs 4"),
     ("resolution: [752, 480]", "resolution: [752]", "expected 2 numbers"),
     ("  - [0.0, 0.0, 0.0, 1.0]\n", "", "4x4"),
-    ("cam1:\n  T_cn_cnm1:", "cam1:\n  T_xx:", "T_cn_cnm1: missing"),
+    ("cam1:\n  T_cn_cnm1:", "cam1:\n  T_xx:", "cam1.T_xx: unknown key"),
+    ("distortion_coeffs: [-0.28340811", "distortion_coefs: [-0.28340811", "unknown key; did you mean distortion_coeffs"),
     ("cam0:", "camA:", "cam0: missing"),
 ])
 def test_kalibr_rejects(tmp_path, old, new, expected):
