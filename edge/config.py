@@ -25,9 +25,11 @@ from edge.color import ColorFilterConfig
 from edge.comms import CommsConfig
 from edge.reconciler import ReconcilerConfig
 from edge.feasibility import RateConfig
+from edge.ros2_outputs import Ros2OutputsConfig
 from edge.sources.bag import BagConfig
 from edge.sources.folder import FolderConfig
 from edge.sources.opencv import OpenCVConfig
+from edge.sources.ros2 import Ros2Config
 from edge.sources.synthetic import SyntheticConfig
 from edge.transport import ForwarderConfig
 
@@ -142,7 +144,8 @@ class StatusSection(_Model):
     interval_s: float = Field(1.0, gt=0)
 
 
-SourceConfig = Annotated[Union[SyntheticConfig, OpenCVConfig, FolderConfig, BagConfig], Field(discriminator="kind")]
+SourceConfig = Annotated[Union[SyntheticConfig, OpenCVConfig, FolderConfig, BagConfig, Ros2Config],
+                         Field(discriminator="kind")]
 
 
 class DaemonConfig(_Model):
@@ -167,6 +170,7 @@ class DaemonConfig(_Model):
     metrics: MetricsSection = Field(default_factory=MetricsSection)
     logging: LoggingSection = Field(default_factory=LoggingSection)
     status: StatusSection = Field(default_factory=StatusSection)
+    ros2_outputs: Ros2OutputsConfig = Field(default_factory=Ros2OutputsConfig)
 
     @field_validator("thresholds")
     @classmethod
@@ -188,7 +192,7 @@ class DaemonConfig(_Model):
 # loading
 
 
-_UNION_TAGS = ("synthetic", "opencv", "folder", "bag")
+_UNION_TAGS = ("synthetic", "opencv", "folder", "bag", "ros2")
 
 
 def _loc_line(root, loc: tuple) -> int | None:
@@ -254,7 +258,7 @@ def parse_config(text: str, where: str = "daemon.yaml") -> DaemonConfig:
         elif err.get("type") == "missing":
             msg = "required key is missing"
         elif err.get("type") == "union_tag_invalid":
-            msg = f"unknown source kind {err.get('input', {}).get('kind') if isinstance(err.get('input'), dict) else ''!r}; use synthetic, opencv, folder or bag"
+            msg = f"unknown source kind {err.get('input', {}).get('kind') if isinstance(err.get('input'), dict) else ''!r}; use synthetic, opencv, folder or bag (devices, files, recordings) or ros2 (live topics)"
         more = f" (and {len(exc.errors()) - 1} more)" if len(exc.errors()) > 1 else ""
         at = f":{line}" if line else ""
         raise UserError(f"{where}{at}: key {_format_loc(loc)}: {msg}{more}") from None

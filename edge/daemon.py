@@ -90,6 +90,7 @@ class Daemon:
         self.solver = None
         self.forwarder = None
         self.metrics: MetricsServer | None = None
+        self.outputs: list = []  # result publishers (edge.ros2_outputs): reports(), detections(), start(), close()
         self.outbox_path: Path | None = None
         self.outbox_counts_at_start: dict = {}
         # decided by plan()
@@ -124,7 +125,7 @@ class Daemon:
         """Release the detector, sources, solver process and metrics socket (run() does it itself at the end)."""
         for r in self.runners:
             r.close()
-        for part in (self.metrics, self.detector, self.solver):
+        for part in (self.metrics, self.detector, self.solver, *self.outputs):
             if part is not None:
                 try:
                     part.close()
@@ -147,6 +148,10 @@ class Daemon:
             self.forwarder = Forwarder(self.outbox_path, fwd_cfg, base_dir=self.config_dir)
         if cfg.metrics.enabled:
             self.metrics = MetricsServer(self.snapshot, cfg.metrics.host, cfg.metrics.port)
+        if cfg.ros2_outputs.enabled:
+            from edge.ros2_outputs import Ros2Outputs
+
+            self.outputs.append(Ros2Outputs(cfg.ros2_outputs, self))
         self._warm_up()
         self.opened = True
         log.info("opened: rig %s (%d cameras used: %s), bundle %s, sources %s", resolve_path(cfg.rig, self.config_dir),
@@ -423,6 +428,8 @@ class Daemon:
                     except Exception:  # a bug on one detection must not stop the pipeline
                         log.exception("pipeline: processing a detection failed")
                         self.count("pipeline_error")
+                    for o in self.outputs:
+                        o.detections(cam, wframe, dets)
                 if time.monotonic() >= next_poll:
                     self._commit(ob, force=False)
                     next_poll = time.monotonic() + 0.5
@@ -433,11 +440,15 @@ class Daemon:
 
     def _commit(self, ob, force: bool) -> None:
         try:
-            if self.pipeline.commit(ob, force=force) and self.forwarder is not None:
+            reports = self.pipeline.commit(ob, force=force)
+            if reports and self.forwarder is not None:
                 self.forwarder.wake()
         except Exception:  # the reports stay unsaved and are committed at the next poll
             log.exception("pipeline: committing reports failed")
             self.count("outbox_commit_failed")
+            return
+        for o in self.outputs:
+            o.reports(reports)
 
     # -- live state -----------------------------------------------------------------------------
     def snapshot(self) -> dict:
@@ -477,6 +488,8 @@ class Daemon:
                 log.info("metrics on %s/metrics and %s/health", self.metrics.url, self.metrics.url)
             if self.forwarder is not None:
                 self.forwarder.start()
+            for o in self.outputs:
+                o.start()
             for r in self.runners:
                 r.start()
             threads = intake.start(list(self.camera_streams.values()) + self.other_streams, self.stop_event, self.cpu)
@@ -549,6 +562,8 @@ class Daemon:
         summary = run_summary(self, self.cpu.snapshot(), flushed, stuck)
         if self.metrics is not None:
             self.metrics.stop()
+        for o in self.outputs:
+            o.close()
         for r in self.runners:
             for s in r.streams:
                 if s.info.name not in stuck:

@@ -92,6 +92,23 @@ sources:                        # at least one; each camera from exactly one sou
   #   speed: 1.0                # 0: as fast as read
   #   stamps: header            # header | bag
   #   typestore: auto           # for bags without message definitions
+  # - kind: ros2                # live ROS 2 topics (needs the [ros2] extra; docs/sources.md)
+  #   cameras: {front: /front/color/image_raw}   # null: the rig's topics; or {front: {topic: T, type: auto, camera_info: auto}}
+  #                             #   type: auto | image | compressed; camera_info: auto (beside the image topic) | TOPIC | null
+  #   lidar: auto               # PointCloud2 topic; auto: the rig LiDAR's topic; null: none
+  #   odometry: auto            # Odometry topic; auto: the only one published at start; null: none
+  #   odom_frame: odom          # header.frame_id odometry must have (null: any): another refuses at start, is counted after
+  #   base_frame: base_link     # child_frame_id odometry must have (null: any)
+  #   camera_info: check        # check (refuse a mismatch with the rig) | warn | ignore
+  #   info_tol_px: 1.0          # fx, fy, cx, cy may differ by this many pixels
+  #   info_tol_dist: 0.001      # a distortion coefficient may differ by this much
+  #   check_size: true          # frames of another size than the rig camera's are counted bad
+  #   qos: sensor_data          # sensor_data (best effort) | reliable
+  #   depth: 5                  # messages kept per topic
+  #   domain_id: null           # null: ROS_DOMAIN_ID (or 0)
+  #   node_name: earlap_edge
+  #   namespace: ""
+  #   start_timeout_s: 5.0      # wait this long at start for publishers, CameraInfo, first odometry / cloud
 
 thresholds: {}                  # f1 per-class t_l overrides of the bundle's, e.g. {rope: 0.3}
 
@@ -195,3 +212,17 @@ logging:
 status:
   enabled: null                 # live status line; null: when stderr is a terminal
   interval_s: 1.0
+
+ros2_outputs:                   # results on ROS 2 topics (needs the [ros2] extra; docs/sources.md); topic null: off
+  enabled: false
+  domain_id: null               # null: ROS_DOMAIN_ID (or 0)
+  node_name: earlap_edge_outputs
+  namespace: ""
+  frame_id: map                 # frame of the report positions (the odometry's world frame, e.g. odom)
+  markers: /earlap/objects      # visualization_msgs/MarkerArray: a sphere + label per reported object
+  reports: /earlap/reports      # std_msgs/String: each committed report's header as JSON
+  diagnostics: /diagnostics     # diagnostic_msgs/DiagnosticArray: daemon + per camera
+  diagnostics_period_s: 1.0
+  detections: null              # std_msgs/String: each inferred frame's detections as JSON (e.g. /earlap/detections)
+  qos: reliable                 # reliable | sensor_data
+  depth: 100                    # messages kept per topic for slow reliable subscribers

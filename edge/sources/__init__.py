@@ -6,6 +6,7 @@
 | `opencv`    | `OpenCVSource`    | `cv2.VideoCapture`: V4L2 device, video file, RTSP/HTTP URL       |
 | `folder`    | `FolderSource`    | a folder of images with timestamps (file, names or a rate)       |
 | `bag`       | `BagSource`       | ROS1/ROS2 bags: Image, CompressedImage, PointCloud2, Odometry    |
+| `ros2`      | `Ros2Source`      | live ROS 2 topics through rclpy (the `[ros2]` extra, imported only when asked for) |
 
 ``make_loader(cfg, rig, where, base_dir)`` picks the loader for a source's config model.
 """
@@ -31,9 +32,10 @@ from edge.sources.base import (
 )
 from edge.sources.folder import FolderConfig, FolderSource
 from edge.sources.opencv import OpenCVConfig, OpenCVSource
+from edge.sources.ros2 import Ros2Config, Ros2Source
 from edge.sources.synthetic import SyntheticConfig
 
-SOURCE_KINDS = ("synthetic", "opencv", "folder", "bag")
+SOURCE_KINDS = ("synthetic", "opencv", "folder", "bag", "ros2")
 
 
 def synthetic_source():
@@ -65,6 +67,8 @@ def make_loader(cfg, rig, where: str = "sources", base_dir: Path | None = None, 
         return FolderSource(cfg, rig, where, base_dir)
     if isinstance(cfg, BagConfig):
         return BagSource(cfg, rig, where, base_dir)
+    if isinstance(cfg, Ros2Config):
+        return Ros2Source(cfg, rig, where)  # rclpy is imported when the loader opens it
     raise TypeError(f"unknown source config {type(cfg).__name__}")
 
 
@@ -82,6 +86,8 @@ __all__ = [
     "OpenCVSource",
     "Pacer",
     "Pose",
+    "Ros2Config",
+    "Ros2Source",
     "Scan",
     "SourceLoader",
     "SourceRunner",
