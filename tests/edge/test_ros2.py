@@ -1,0 +1,545 @@
+"""The daemon on ROS 2 topics: the ``ros2`` source and ``ros2_outputs`` with real rclpy processes.
+
+A publisher process (``_ros2_pub.py``) replays the synthetic rig (the small 320x200 rig, the
+simulator's cache built here first) as ROS 2 messages: five cameras in five encodings (bgr8,
+nv12, yuv422 = UYVY, mono8 with padded rows, and PNG CompressedImage), their CameraInfo, the
+LiDAR as an organized PointCloud2 (NaN for no return, intensity, ring, per-point time) and
+Odometry, plus a few wrong topics for the refusals. References: the simulator's own frames, scans
+and poses (pixel-exact, stamps exact), hand-built messages, the daemon's summary.
+
+Rates and sizes: the replay runs at 0.4 x real time (10 frames/s per camera of 190 KB at most)
+with reliable QoS on the publisher, so every frame arrives on a loaded 2-core machine (FACTS.md:
+best effort at 1280x800 x 25 Hz loses most frames; docs/sources.md has the measurements). Each
+test process uses its own ROS domain (from its pid) and localhost-only discovery.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import re
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import yaml
+
+from calib import load_rig
+from earlap.errors import UserError
+from edge.config import load_config
+from edge.daemon import Daemon
+from edge.sources.bag import BadMessage
+from edge.sources.ros2 import (
+    RosNode,
+    Ros2Config,
+    Ros2Source,
+    camera_info_mismatch,
+    cloud_points,
+    frame_from_image,
+    stamp_of,
+    stamp_to_msg,
+)
+from edge.sources.synthetic import SyntheticConfig
+from edge.types import FrameError
+from sim.source import SyntheticSource
+
+sys.path.insert(0, str(Path(__file__).parent))
+from _daemon_kit import daemon_config, fixture_bundle, small_rig  # noqa: E402
+
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2, PointField  # noqa: E402
+
+HERE = Path(__file__).parent
+ROOT = HERE.parents[1]
+DOMAIN = 10 + os.getpid() % 200
+OFFSET = 1000.0  # s added to the simulator's stamps (ROS time is never 0)
+ENC = {"front": "bgr8", "front_left": "nv12", "rear_left": "yuv422", "rear_right": "mono8", "front_right": "png"}
+
+
+def _topic(cam):
+    base = f"/{cam}/color/image_raw"
+    return base + "/compressed" if ENC[cam] == "png" else base
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    """The rig, the simulator's cache, the fixture bundle and the publisher process (module-wide)."""
+    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    d = tmp_path_factory.mktemp("ros2")
+    rig_path = small_rig(d)
+    rig = load_rig(rig_path)
+    # few keyframes (key_every 25): the cache builds in seconds; speed 0.4: 10 frames/s per camera
+    syn = SyntheticConfig(seed=5, route={"length_m": 4.0, "duration_s": 4.0, "turn_deg_s": 180.0}, key_every=25,
+                          world={"n_artifacts": 4, "n_distractors": 2}, cache_dir=str(d / "cache"), workers=1, speed=0.4)
+    SyntheticSource(syn, rig, progress=False)()
+    cams = {c: {"topic": _topic(c), "encoding": e, "info": f"/{c}/color/camera_info", "step_pad": 32 if e == "mono8" else 0}
+            for c, e in ENC.items()}
+    log = d / "sent.jsonl"
+    spec = {"domain_id": DOMAIN, "rig": str(rig_path), "synthetic": syn.model_dump(), "qos": "reliable",
+            "stamp_offset": OFFSET, "log": str(log), "cameras": cams, "lidar": {"topic": "/lidar/points"},
+            "odometry": {"topic": "/odom", "frame": "odom", "child": "base_link"},
+            "extra": {"string": "/bad/string", "noxyz": "/bad/points", "odom_best_effort": "/bad/odom_be",
+                      "info_wrong": {"topic": "/bad/camera_info", "camera": "front", "scale": 1.1}}}
+    (d / "spec.json").write_text(json.dumps(spec))
+    pub = subprocess.Popen([sys.executable, str(HERE / "_ros2_pub.py"), str(d / "spec.json")], stdin=subprocess.PIPE,
+                           stdout=subprocess.PIPE, text=True, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    line = pub.stdout.readline().strip()
+    assert line == "ready", f"publisher said {line!r}"
+
+    def command(text):
+        pub.stdin.write(text + "\n")
+        pub.stdin.flush()
+        assert pub.stdout.readline().startswith("ok"), text
+
+    w = {"dir": d, "rig_path": rig_path, "rig": rig, "syn": syn, "log": log, "command": command,
+         "cameras": {c: v["topic"] for c, v in cams.items()}}
+    yield w
+    try:
+        pub.stdin.write("quit\n")
+        pub.stdin.flush()
+    except OSError:
+        pass
+    try:
+        assert pub.wait(20) == 0, "the publisher did not exit cleanly"
+    finally:
+        if pub.poll() is None:
+            pub.kill()
+
+
+def _cfg(world, **over) -> Ros2Config:
+    base = {"domain_id": DOMAIN, "cameras": dict(world["cameras"]), "odometry": "/odom", "odom_frame": "odom",
+            "base_frame": "base_link",
+            "start_timeout_s": 8.0}
+    base.update(over)
+    return Ros2Config.model_validate(base)
+
+
+def _read_for(runner, seconds: float) -> dict:
+    got = {s.info.name: [] for s in runner.streams}
+
+    def pump(s):
+        for item in s.read():
+            got[s.info.name].append(item)
+
+    runner.start()
+    threads = [threading.Thread(target=pump, args=(s,), daemon=True) for s in runner.streams]
+    for t in threads:
+        t.start()
+    time.sleep(seconds)
+    for s in runner.streams:
+        s.stop()
+    for t in threads:
+        t.join(5)
+        assert not t.is_alive(), "a stream did not stop"
+    return got
+
+
+def _sent(world) -> dict:
+    """(name, stamp ns) -> (seq, sec, nanosec) of every message the publisher logged."""
+    out = {}
+    for line in world["log"].read_text().splitlines():
+        r = json.loads(line)
+        out[(r["name"], r["sec"] * 1_000_000_000 + r["ns"])] = (r["seq"], r["sec"], r["ns"])
+    return out
+
+
+def _expected_image(f, enc):
+    """What the source must deliver for the simulator's frame ``f`` (NV12) sent as ``enc``."""
+    if enc in ("bgr8", "png"):
+        return f.to_bgr(), None, "bgr"
+    if enc == "nv12":
+        return f.image, f.chroma, "nv12"
+    if enc == "mono8":
+        return f.image, None, "gray"
+    assert enc == "yuv422"
+    c = np.repeat(f.chroma, 2, axis=0)
+    p = np.empty((f.height, f.width, 2), np.uint8)
+    p[:, 0::2, 0], p[:, 1::2, 0], p[:, :, 1] = c[:, :, 0], c[:, :, 1], f.image
+    return p, None, "uyvy"
+
+
+# --------------------------------------------------------------------------------------------- units (no DDS)
+
+
+def _image(h, w, enc, data, step, stamp=1001.5):
+    m = Image()
+    m.height, m.width, m.encoding, m.step = h, w, enc, step
+    m.data = np.ascontiguousarray(data).tobytes()
+    stamp_to_msg(stamp, m.header.stamp)
+    return m
+
+
+def test_image_messages_convert_like_opencv():
+    rng = np.random.default_rng(1)
+    h, w = 40, 64
+    bgr = rng.integers(0, 256, (h, w, 3), dtype=np.uint8)
+    pad = np.zeros((h, 16), np.uint8)
+    f = frame_from_image(_image(h, w, "bgr8", np.concatenate([bgr.reshape(h, -1), pad], 1), w * 3 + 16), "c", 1)
+    assert f.fmt == "bgr" and np.array_equal(f.image, bgr) and f.stamp == 1001.5
+    f = frame_from_image(_image(h, w, "rgb8", bgr[:, :, ::-1].reshape(h, -1), w * 3), "c", 1)
+    assert f.fmt == "rgb" and np.array_equal(f.to_bgr(), bgr)
+    gray = bgr[:, :, 0]
+    f = frame_from_image(_image(h, w, "mono8", gray, w), "c", 1)
+    assert f.fmt == "gray" and np.array_equal(f.image, gray)
+    i420 = cv2.cvtColor(bgr, cv2.COLOR_BGR2YUV_I420)
+    y, u, v = i420[:h], i420[h: h + h // 4].reshape(h // 2, w // 2), i420[h + h // 4:].reshape(h // 2, w // 2)
+    uv = np.stack([u, v], -1)
+    nv12 = np.concatenate([y, uv.reshape(h // 2, w)])
+    f = frame_from_image(_image(h, w, "nv12", nv12, w), "c", 1)
+    assert f.fmt == "nv12" and np.array_equal(f.image, y) and np.array_equal(f.chroma, uv)
+    np.testing.assert_array_equal(f.to_bgr(), cv2.cvtColor(nv12, cv2.COLOR_YUV2BGR_NV12))
+    packed = rng.integers(0, 256, (h, w, 2), dtype=np.uint8)
+    for enc, fmt, code in (("yuv422", "uyvy", cv2.COLOR_YUV2BGR_UYVY), ("uyvy", "uyvy", cv2.COLOR_YUV2BGR_UYVY),
+                           ("yuv422_yuy2", "yuyv", cv2.COLOR_YUV2BGR_YUYV), ("yuyv", "yuyv", cv2.COLOR_YUV2BGR_YUYV)):
+        f = frame_from_image(_image(h, w, enc, packed.reshape(h, -1), w * 2), "c", 1)
+        assert f.fmt == fmt and np.array_equal(f.image, packed)
+        np.testing.assert_array_equal(f.to_bgr(), cv2.cvtColor(packed, code))
+    c = CompressedImage()
+    c.format = "png"
+    c.data = cv2.imencode(".png", bgr)[1].tobytes()
+    stamp_to_msg(7.25, c.header.stamp)
+    f = frame_from_image(c, "c", 1, compressed=True)
+    assert f.fmt == "bgr" and np.array_equal(f.image, bgr) and f.stamp == 7.25
+    # what is refused, with its reason
+    for msg, reason, comp in ((_image(h, w, "bayer_rggb8", gray, w), "format", False),
+                              (_image(h, w, "bgr8", bgr[: h // 2], w * 3), "layout", False),
+                              (_image(h, w, "nv12", y, w), "layout", False),
+                              (_image(h, w, "bgr8", bgr, w * 3, stamp=0.0), "stamp", False)):
+        with pytest.raises(FrameError) as e:
+            frame_from_image(msg, "c", 1, comp)
+        assert e.value.reason == reason and "\n" not in str(e.value)
+    c.data = b"not a png at all"
+    with pytest.raises(FrameError) as e:
+        frame_from_image(c, "c", 1, compressed=True)
+    assert e.value.reason == "layout"
+    c.format = "theora"
+    with pytest.raises(FrameError) as e:
+        frame_from_image(c, "c", 1, compressed=True)
+    assert e.value.reason == "format"
+
+
+def _cloud(rows, fields, point_step, row_pad=0, big=False):
+    """A PointCloud2 from (H, W) rows of per-point dicts; fields [(name, offset, datatype, numpy type)]."""
+    H, W = len(rows), len(rows[0])
+    row_step = W * point_step + row_pad
+    buf = bytearray(row_step * H)
+    e = ">" if big else "<"
+    for i, row in enumerate(rows):
+        for j, p in enumerate(row):
+            for name, off, _, nt in fields:
+                b = np.array([p[name]], np.dtype(nt).newbyteorder(e)).tobytes()
+                at = i * row_step + j * point_step + off
+                buf[at: at + len(b)] = b
+    m = PointCloud2()
+    m.height, m.width, m.point_step, m.row_step, m.is_bigendian, m.is_dense = H, W, point_step, row_step, big, False
+    pf = []
+    for name, off, dt, _ in fields:
+        f = PointField()
+        f.name, f.offset, f.datatype, f.count = name, off, dt, 1
+        pf.append(f)
+    m.fields = pf
+    m.data = bytes(buf)
+    return m
+
+
+@pytest.mark.parametrize("big", [False, True], ids=["little", "big-endian"])
+def test_pointcloud2_with_odd_offsets_and_point_step(big):
+    rng = np.random.default_rng(2)
+    H, W = 3, 5
+    P = rng.normal(0, 10, (H, W, 3)).astype(np.float32)
+    P[1, 2] = np.nan  # no return
+    P[2, 4, 1] = np.inf
+    I = rng.uniform(0, 100, (H, W)).astype(np.float32)
+    T = (np.arange(H * W, dtype=np.uint32) * 1000).reshape(H, W)
+    F32, U32, U8 = PointField.FLOAT32, PointField.UINT32, PointField.UINT8
+    # z first, x at an odd offset, y after a byte of padding, point_step 23, padded rows
+    fields = [("z", 0, F32, np.float32), ("ring", 4, U8, np.uint8), ("x", 5, F32, np.float32), ("y", 10, F32, np.float32),
+              ("intensity", 14, F32, np.float32), ("t", 18, U32, np.uint32)]
+    rows = [[{"x": P[i, j, 0], "y": P[i, j, 1], "z": P[i, j, 2], "ring": i, "intensity": I[i, j], "t": T[i, j]}
+             for j in range(W)] for i in range(H)]
+    pts, inten, t = cloud_points(_cloud(rows, fields, 23, row_pad=7, big=big))
+    keep = np.isfinite(P.reshape(-1, 3)).all(1)
+    assert keep.sum() == H * W - 2
+    np.testing.assert_array_equal(pts, P.reshape(-1, 3)[keep])
+    np.testing.assert_array_equal(inten, I.reshape(-1)[keep])
+    np.testing.assert_allclose(t, (T.reshape(-1)[keep] * 1e-9).astype(np.float32))  # Ouster's t: ns
+    # unorganized (height 1), no intensity, no time
+    flat = _cloud([[{"x": 1.5, "y": -2.0, "z": 0.25}, {"x": 3.0, "y": 0.0, "z": -1.0}]],
+                  [("x", 0, F32, np.float32), ("y", 4, F32, np.float32), ("z", 8, F32, np.float32)], 16)
+    pts, inten, t = cloud_points(flat)
+    np.testing.assert_array_equal(pts, [[1.5, -2.0, 0.25], [3.0, 0.0, -1.0]])
+    assert inten is None and t is None
+    with pytest.raises(BadMessage, match="without x y z"):
+        cloud_points(_cloud([[{"a": 1.0, "b": 2.0, "c": 3.0}]],
+                            [("a", 0, F32, np.float32), ("b", 4, F32, np.float32), ("c", 8, F32, np.float32)], 12))
+    with pytest.raises(BadMessage, match="not a float"):
+        cloud_points(_cloud([[{"x": 1, "y": 2, "z": 3}]],
+                            [("x", 0, U32, np.uint32), ("y", 4, U32, np.uint32), ("z", 8, U32, np.uint32)], 12))
+
+
+def test_camera_info_comparison(world):
+    m = world["rig"].cameras["front"].model
+    ci = CameraInfo()
+    ci.width, ci.height, ci.distortion_model = m.width, m.height, "plumb_bob"
+    ci.k = m.K.ravel().tolist()
+    ci.d = [float(v) for v in m.dist]
+    assert camera_info_mismatch(ci, m, 1.0, 1e-3) == []
+    K = m.K.copy()
+    K[0, 0] += 0.5  # within the pixel tolerance
+    ci.k = K.ravel().tolist()
+    assert camera_info_mismatch(ci, m, 1.0, 1e-3) == []
+    K[0, 0] += 2.0
+    ci.k = K.ravel().tolist()
+    diff = camera_info_mismatch(ci, m, 1.0, 1e-3)
+    assert len(diff) == 1 and diff[0].startswith(f"fx {m.fx + 2.5:.3f} vs {m.fx:.3f}")
+    ci.k = m.K.ravel().tolist()
+    ci.width = m.width * 2
+    ci.d = [float(v) + 0.01 for v in m.dist]
+    diff = camera_info_mismatch(ci, m, 1.0, 1e-3)
+    assert any(d.startswith("size 640x200") for d in diff) and any(d.startswith("distortion") for d in diff)
+    ci.width, ci.distortion_model, ci.d = m.width, "equidistant", [0.0] * 4
+    assert any("distortion model" in d for d in camera_info_mismatch(ci, m, 1.0, 1e-3))
+    ci.k = [0.0] * 9
+    assert any("all zeros" in d for d in camera_info_mismatch(ci, m, 1.0, 1e-3))
+
+
+def test_stamps_round_trip_to_the_nanosecond():
+    m = Image()
+    for t in (0.0, 1.0, 1001.016, 1.7e9 + 0.123456789, 12.999999999):
+        stamp_to_msg(t, m.header.stamp)
+        assert 0 <= m.header.stamp.nanosec < 1_000_000_000
+        assert abs(stamp_of(m.header.stamp) - t) <= 1e-9 * max(1.0, abs(t)) * 2
+
+
+def test_without_rclpy_one_line_naming_the_extra(world, tmp_path):
+    """No rclpy: every other source and `edge --help` work; a ros2 config exits 2 with one line."""
+    bundle = fixture_bundle(tmp_path, conv_channels=0)
+    cfg = daemon_config(tmp_path, world["rig_path"], bundle, tmp_path / "cache",
+                        sources=[{"kind": "ros2", "domain_id": DOMAIN}], ros2_outputs={"enabled": True})
+    block = ("import sys, importlib.abc\n"
+             "class B(importlib.abc.MetaPathFinder):\n"
+             "    def find_spec(self, name, path, target=None):\n"
+             "        if name.split('.')[0] in ('rclpy', 'sensor_msgs', 'nav_msgs', 'std_msgs'):\n"
+             "            raise ImportError(f'No module named {name!r}')\n"
+             "sys.meta_path.insert(0, B())\n"
+             "from edge.cli import main\n")
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    r = subprocess.run([sys.executable, "-c", block + "sys.exit(main(['--help']))"], capture_output=True, text=True,
+                       env=env, timeout=120)
+    assert r.returncode == 0 and "run" in r.stdout, r.stderr
+    code = block + (f"import edge.sources, edge.config\nassert 'rclpy' not in sys.modules\n"
+                    f"sys.exit(main(['run', '--config', {str(cfg)!r}, '--out', {str(tmp_path / 'out')!r}, '--duration', '1']))")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=180)
+    assert r.returncode == 2, (r.stdout, r.stderr)
+    lines = [ln for ln in r.stderr.splitlines() if "rclpy" in ln]
+    assert len(lines) == 1 and "pip install 'earlap-edge[ros2]'" in lines[0] and "sources[0]" in lines[0], r.stderr
+
+
+# --------------------------------------------------------------------------------------------- over DDS
+
+
+def test_replay_delivers_the_synthetic_rig_exactly(world):
+    runner = Ros2Source(_cfg(world, qos="reliable"), world["rig"])()
+    try:
+        kinds = {s.info.name: (s.info.kind, s.info.pixel_format) for s in runner.streams}
+        assert kinds["front_left"] == ("camera", "nv12") and kinds["rear_left"] == ("camera", "uyvy")
+        assert kinds["lidar"][0] == "lidar" and kinds["odometry"][0] == "odometry"
+        got = _read_for(runner, 3.0)
+        stats = {s.info.name: dict(s.stats) for s in runner.streams}
+    finally:
+        runner.close()
+    sent = _sent(world)
+    ref = SyntheticSource(world["syn"].model_copy(update={"speed": 0.0}), world["rig"], progress=False)()
+    cams = {s.info.name: s for s in ref.streams if s.info.kind == "camera"}
+    for cam, enc in ENC.items():
+        frames = got[cam]
+        assert len(frames) >= 10, (cam, stats[cam])  # 10 frames/s for 3 s, less start-up
+        assert stats[cam]["rejected"] == 0 and stats[cam]["dropped"] == 0, stats[cam]
+        for f in frames:
+            seq, sec, ns = sent[(cam, round(f.stamp * 1e9))]
+            assert f.stamp == sec + ns * 1e-9  # the header stamp, exactly
+            simf = cams[cam].frame_at(seq)
+            assert abs(f.stamp - (simf.stamp + OFFSET)) < 1e-6
+            img, chroma, fmt = _expected_image(simf, enc)
+            assert f.fmt == fmt and np.array_equal(f.image, img), (cam, seq)
+            if chroma is not None:
+                assert np.array_equal(f.chroma, chroma)
+    # LiDAR: the simulator's points less the no-returns (NaN on the wire), intensity and time parsed
+    scans = got["lidar"]
+    assert len(scans) >= 4 and stats["lidar"]["rejected"] == 0
+    lid = next(s for s in ref.streams if s.info.kind == "lidar")
+    by_seq = {}
+    want = max(sent[("lidar", round(s.stamp * 1e9))][0] for s in scans)
+    for sc in lid.read():
+        by_seq[sc.seq] = sc
+        if sc.seq >= want:
+            lid.stop()
+    for sc in scans:
+        seq, sec, ns = sent[("lidar", round(sc.stamp * 1e9))]
+        assert sc.stamp == sec + ns * 1e-9
+        P = by_seq[seq].points
+        hit = np.any(P != 0, axis=1)
+        np.testing.assert_array_equal(sc.points, P[hit])
+        np.testing.assert_array_equal(sc.intensity, (np.arange(P.shape[0]) % 255)[hit].astype(np.float32))
+        assert sc.time is not None and sc.time.shape == (int(hit.sum()),)
+    # odometry: the route's poses (through a quaternion: within rounding)
+    poses = got["odometry"]
+    assert len(poses) >= 20 and stats["odometry"]["rejected"] == 0
+    od = next(s for s in ref.streams if s.info.kind == "odometry")
+    want = max(sent[("odometry", round(p.stamp * 1e9))][0] for p in poses)
+    ref_poses = {}
+    for p in od.read():
+        ref_poses[p.seq] = p
+        if p.seq >= want:
+            od.stop()
+    for p in poses:
+        seq, sec, ns = sent[("odometry", round(p.stamp * 1e9))]
+        assert p.stamp == sec + ns * 1e-9 and p.frame == "odom"
+        np.testing.assert_allclose(p.T_world_base, ref_poses[seq].T_world_base, atol=1e-9)
+
+
+def _refusal(world, **over) -> str:
+    with pytest.raises(UserError) as e:
+        Ros2Source(_cfg(world, **over), world["rig"], "sources[0]")()
+    msg = str(e.value)
+    assert "\n" not in msg and msg.startswith("sources[0]: ros2"), msg
+    return msg
+
+
+def test_start_up_refusals_are_one_line(world, caplog):
+    cams = dict(world["cameras"])
+    # a topic of the wrong message type
+    msg = _refusal(world, cameras={**cams, "front": "/bad/string"})
+    assert "/bad/string (camera front) is std_msgs/msg/String, expected sensor_msgs/msg/Image or" in msg
+    # CameraInfo that does not match the rig: the numbers; warn: it starts
+    wrong = {**cams, "front": {"topic": cams["front"], "camera_info": "/bad/camera_info"}}
+    m = world["rig"].cameras["front"].model
+    msg = _refusal(world, cameras=wrong)
+    assert f"fx {m.fx * 1.1:.3f} vs {m.fx:.3f}" in msg and f"fy {m.fy * 1.1:.3f} vs {m.fy:.3f}" in msg
+    assert "camera_info: warn" in msg
+    with caplog.at_level("WARNING", logger="edge.sources.ros2"):
+        Ros2Source(_cfg(world, cameras=wrong, camera_info="warn", lidar=None, odometry=None), world["rig"])().close()
+    assert any("does not match rig camera front" in r.getMessage() for r in caplog.records)
+    # a cloud without x y z floats
+    msg = _refusal(world, lidar="/bad/points")
+    assert "/bad/points: PointCloud2 without x y z fields (has a, b, c)" in msg
+    # odometry in another frame
+    msg = _refusal(world, odom_frame="map")
+    assert "odometry in frame 'odom', configured odom_frame is 'map'" in msg
+    # a best-effort publisher and a reliable subscription
+    msg = _refusal(world, odometry="/bad/odom_be", qos="reliable", lidar=None)
+    assert "/bad/odom_be (odometry) is published best effort" in msg and "qos: sensor_data" in msg
+    # odometry auto with two Odometry topics published
+    assert "2 Odometry topics are published (/bad/odom_be, /odom)" in _refusal(world, odometry="auto")
+    # a camera topic nobody publishes (its type cannot be found), the near miss listed
+    msg = _refusal(world, cameras={**cams, "front": "/front/color/image"}, start_timeout_s=4.0)  # discovery: < 4 s
+    assert "/front/color/image (camera front) has no publisher after 4 s" in msg and "/front/color/image_raw (Image)" in msg
+    # a rig camera the rig does not have
+    assert "not in the rig" in _refusal(world, cameras={"nose": "/nose/image"})
+
+
+def test_running_rejections_are_counted_not_fatal(world, tmp_path):
+    # the rig's cameras at another size: every frame is refused as "size" (CameraInfo not looked at)
+    big = load_rig(small_rig(tmp_path, 352, 220))
+    runner = Ros2Source(_cfg(world, camera_info="ignore", cameras={"front": world["cameras"]["front"]}), big)()
+    try:
+        odo = next(s for s in runner.streams if s.info.kind == "odometry")
+        odo.odom_frame = "map"  # as if the odometry changed frames while running
+        got = _read_for(runner, 2.0)
+        stats = {s.info.name: dict(s.stats) for s in runner.streams}
+    finally:
+        runner.close()
+    bad = got["front"]
+    assert len(bad) >= 5 and all(f.image is None and f.meta["reason"] == "size" for f in bad)
+    assert stats["front"]["rejected_reasons"] == {"size": len(bad)}
+    assert got["odometry"] == [] and stats["odometry"]["rejected_reasons"]["frame"] >= 10
+    assert len(got["lidar"]) >= 2  # the other streams carry on
+
+
+def _outputs_listener(domain: int):
+    """A separate node that records what the daemon publishes."""
+    from diagnostic_msgs.msg import DiagnosticArray
+    from std_msgs.msg import String
+    from visualization_msgs.msg import MarkerArray
+
+    ros = RosNode("earlap_test_listener", "", domain, "test")
+    rec = {"markers": [], "reports": [], "diagnostics": [], "detections": []}
+    for key, cls, topic in (("markers", MarkerArray, "/earlap/objects"), ("reports", String, "/earlap/reports"),
+                            ("diagnostics", DiagnosticArray, "/diagnostics"), ("detections", String, "/earlap/detections")):
+        ros.node.create_subscription(cls, topic, lambda m, k=key: rec[k].append((time.monotonic(), m)), 50)
+    return ros, rec
+
+
+@pytest.mark.slow
+def test_daemon_runs_on_ros2_topics_and_publishes_its_results(world, tmp_path):
+    """The daemon on the replay (sensor-data QoS), one camera silent for 2.5 s; its markers,
+    report headers, diagnostics and detections seen by another node."""
+    from edge.artifacts import ARTIFACTS
+
+    bundle = fixture_bundle(tmp_path)
+    src = {"kind": "ros2", "domain_id": DOMAIN, "cameras": dict(world["cameras"]), "odometry": "/odom", "odom_frame": "odom",
+           "start_timeout_s": 8.0}
+    out_cfg = {"enabled": True, "domain_id": DOMAIN, "detections": "/earlap/detections", "frame_id": "odom"}
+    cfg_path = daemon_config(tmp_path, world["rig_path"], bundle, tmp_path / "unused", sources=[src], ros2_outputs=out_cfg,
+                             rate={"hz": 2.0, "stall_after_s": 0.6},
+                             filters={"color": {"enabled": False}, "comms": {"min_observations": 1}})
+    ros, rec = _outputs_listener(DOMAIN)
+    try:
+        dm = Daemon(load_config(cfg_path), cfg_path.parent, tmp_path / "out", duration_s=9.0, progress=False,
+                    install_signals=False)
+        dm.open()
+        dm.plan(echo=lambda line: None)
+        marks = {}
+        timers = [threading.Timer(3.0, lambda: (marks.setdefault("silent", time.monotonic()),
+                                                world["command"]("silence rear_left"))),
+                  threading.Timer(5.5, lambda: (marks.setdefault("resumed", time.monotonic()),
+                                                world["command"]("resume rear_left")))]
+        for t in timers:
+            t.start()
+        s = dm.run()
+        for t in timers:
+            t.join()
+        time.sleep(1.0)  # the last messages on their way
+    finally:
+        ros.close()
+    cams = s["cameras"]
+    for c in ENC:
+        assert cams[c]["inferences"] >= 4 and cams[c]["frames_bad"] == 0, (c, cams[c])
+    rl = cams["rear_left"]
+    assert rl["stalls"] >= 1 and len(rl["rejoin_ms"]) >= 1, rl  # silent topic = stalled camera, and it came back
+    st = s["stages"]
+    assert st["f1_detections"] == 2 * st["frames_inferred"] == st["f2_kept"]  # the fixture graph: 2 boxes a frame
+    assert st["f3_observations"] > 0 and st["f4_reports"] >= 1, st
+    assert {k for k in s["errors"] if not k.startswith(("no_scan", "no_pose"))} == set(), s["errors"]
+    # markers: a sphere and a label per reported object, in the class's colour
+    arrays = [m for _, m in rec["markers"]]
+    spheres = [mk for a in arrays for mk in a.markers if mk.ns == "earlap/objects"]
+    labels = [mk for a in arrays for mk in a.markers if mk.ns == "earlap/labels"]
+    assert spheres and len(spheres) == len(labels) and spheres[0].header.frame_id == "odom"
+    headers = [json.loads(m.data) for _, m in rec["reports"]]
+    assert len(headers) == st["f4_reports"] == len(spheres)
+    for h, sp, lb in zip(headers, spheres, labels):
+        cls = ARTIFACTS[h["class"]]
+        assert (sp.pose.position.x, sp.pose.position.y, sp.pose.position.z) == pytest.approx(h["position"])
+        assert (round(sp.color.b * 255), round(sp.color.g * 255), round(sp.color.r * 255)) == cls.colors_bgr[0]
+        assert lb.text == f"{h['label']} {h['median_confidence']:.2f} n={h['n_obs']}"
+        assert h["schema"] and h["robot_id"] == "test"
+    # diagnostics at 1 Hz: the daemon and every camera; rear_left not active while silent
+    diags = rec["diagnostics"]
+    assert len(diags) >= 5
+    names = {st_.name for _, d in diags for st_ in d.status}
+    assert {"earlap: daemon"} | {f"earlap: camera {c}" for c in ENC} <= names
+    daemon_vals = {kv.key: kv.value for kv in diags[-1][1].status[0].values}
+    assert daemon_vals["guarantee"] == "True" and daemon_vals["rung"] and "outbox_backlog" in daemon_vals
+    during = [st_.message for t, d in diags if marks["silent"] + 1.0 < t < marks["resumed"]
+              for st_ in d.status if st_.name == "earlap: camera rear_left"]
+    assert "stalled" in during, during
+    # detections: every inferred frame, 2 boxes each
+    dets = [json.loads(m.data) for _, m in rec["detections"]]
+    assert len(dets) == st["frames_inferred"]
+    assert all(len(d["detections"]) == 2 and len(d["detections"][0]["box"]) == 4 for d in dets)
