@@ -51,6 +51,8 @@ __all__ = [
     "CommsFilter",
     "Report",
     "ReportImage",
+    "PreparedCrop",
+    "prepare_crop",
     "REPORT_SCHEMA",
     "REPORT_VERSION",
     "IMAGE_KINDS",
@@ -284,6 +286,54 @@ def _box_luma(image: np.ndarray, box) -> float:
     return 0.114 * m[0] + 0.587 * m[1] + 0.299 * m[2]
 
 
+@dataclass(frozen=True)
+class PreparedCrop:
+    """An observation's crop as f4 attaches it: the JPEG (None: nothing to cut), its size, the box
+    in its pixels, and the mean luma inside the box in the frame (the "brightest" criterion)."""
+
+    jpeg: bytes | None
+    width: int
+    height: int
+    box: tuple[float, float, float, float]
+    brightness: float
+
+
+def prepare_crop(cfg: "CommsConfig", obs: Observation, brightness: float | None = None) -> PreparedCrop | None:
+    """Cut and encode ``obs``'s crop from its frame (``cfg.image_mode``, context, size, quality).
+    None when the observation has no frame; ``jpeg`` None when the crop is empty or does not
+    encode. The detector computer of a split robot calls it for every observation it sends."""
+    img = obs.image
+    if img is None or not isinstance(img, np.ndarray) or img.ndim not in (2, 3) or img.size == 0:
+        return None
+    if brightness is None:
+        brightness = _box_luma(img, obs.box)
+    H, W = img.shape[:2]
+    b = np.asarray(obs.box, dtype=np.float64)
+    empty = PreparedCrop(None, 0, 0, (0.0, 0.0, 0.0, 0.0), float(brightness))
+    if cfg.image_mode == "crop":
+        w, h = b[2] - b[0], b[3] - b[1]
+        cx, cy = (b[0] + b[2]) / 2, (b[1] + b[3]) / 2
+        hw = max(w * (0.5 + cfg.crop_context), cfg.crop_min_side / 2)
+        hh = max(h * (0.5 + cfg.crop_context), cfg.crop_min_side / 2)
+        x0, x1 = max(int(math.floor(cx - hw)), 0), min(int(math.ceil(cx + hw)), W)
+        y0, y1 = max(int(math.floor(cy - hh)), 0), min(int(math.ceil(cy + hh)), H)
+        if x1 <= x0 or y1 <= y0:
+            return empty
+        crop = img[y0:y1, x0:x1]
+    else:
+        x0 = y0 = 0
+        crop = img
+    ch, cw = crop.shape[:2]
+    s = min(1.0, cfg.image_max_side / max(ch, cw))
+    if s < 1.0:
+        crop = cv2.resize(crop, (max(1, round(cw * s)), max(1, round(ch * s))), interpolation=cv2.INTER_AREA)
+    ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(crop), [cv2.IMWRITE_JPEG_QUALITY, cfg.jpeg_quality])
+    if not ok:
+        return empty
+    box = tuple(float(v) for v in ((b[0] - x0) * s, (b[1] - y0) * s, (b[2] - x0) * s, (b[3] - y0) * s))
+    return PreparedCrop(buf.tobytes(), int(crop.shape[1]), int(crop.shape[0]), box, float(brightness))
+
+
 class CommsFilter:
     """f4 (see the module docstring): ``offer`` accepted observations, ``poll`` for reports."""
 
@@ -298,18 +348,26 @@ class CommsFilter:
 
     # ------------------------------------------------------------------------------ images
     def offer(self, object_id: str, obs: Observation, distance_m: float = float("nan")) -> None:
-        """Consider ``obs`` (just matched to ``object_id`` by f3) for the object's images."""
+        """Consider ``obs`` (just matched to ``object_id`` by f3) for the object's images.
+
+        The crop is cut and encoded from ``obs.image`` only when it wins a criterion; an
+        observation that comes without its frame (from the detector computer, ``--role mapper``)
+        brings its crop ready-made in ``obs.crop`` (:func:`prepare_crop`, the same bytes)."""
         cfg = self.config
         self.stats["offered"] += 1
         if cfg.max_images == 0:
             return
-        img = obs.image
-        if img is None or not isinstance(img, np.ndarray) or img.ndim not in (2, 3) or img.size == 0:
+        img, prepared = obs.image, obs.crop
+        if prepared is not None:
+            brightness = prepared.brightness
+        elif img is None or not isinstance(img, np.ndarray) or img.ndim not in (2, 3) or img.size == 0:
             self.stats["no_image"] += 1
             return
+        else:
+            brightness = _box_luma(img, obs.box)
         dist = float(obs.range_m) if obs.has_range else float(distance_m)
         values = {
-            "brightest": _box_luma(img, obs.box),
+            "brightest": brightness,
             "sharpest": float(obs.sharpness),
             "most_confident": float(obs.confidence),
             "closest": -dist,  # bigger is better
@@ -326,47 +384,21 @@ class CommsFilter:
                 won.append((k, v))
         if not won:
             return
-        image = self._encode(obs, values["brightest"], dist)
-        if image is None:
+        fresh = prepared is None
+        if fresh:
+            prepared = prepare_crop(cfg, obs, brightness)
+        if prepared is None or prepared.jpeg is None:  # an empty crop, or one that did not encode
+            self.stats["no_image"] += 1
             return
+        if fresh:
+            self.stats["images_encoded"] += 1
+        image = ReportImage(
+            kinds=(), camera=obs.camera, stamp=float(obs.stamp), seq=int(obs.seq), confidence=float(obs.confidence),
+            range_m=float(obs.range_m), distance_m=float(dist), brightness=float(prepared.brightness),
+            sharpness=float(obs.sharpness), box=prepared.box, width=prepared.width, height=prepared.height,
+            jpeg=prepared.jpeg)
         for k, v in won:
             kept.best[k] = (v, image)
-
-    def _encode(self, obs: Observation, brightness: float, dist: float) -> ReportImage | None:
-        cfg = self.config
-        img = obs.image
-        H, W = img.shape[:2]
-        b = np.asarray(obs.box, dtype=np.float64)
-        if cfg.image_mode == "crop":
-            w, h = b[2] - b[0], b[3] - b[1]
-            cx, cy = (b[0] + b[2]) / 2, (b[1] + b[3]) / 2
-            hw = max(w * (0.5 + cfg.crop_context), cfg.crop_min_side / 2)
-            hh = max(h * (0.5 + cfg.crop_context), cfg.crop_min_side / 2)
-            x0, x1 = max(int(math.floor(cx - hw)), 0), min(int(math.ceil(cx + hw)), W)
-            y0, y1 = max(int(math.floor(cy - hh)), 0), min(int(math.ceil(cy + hh)), H)
-            if x1 <= x0 or y1 <= y0:
-                self.stats["no_image"] += 1
-                return None
-            crop = img[y0:y1, x0:x1]
-        else:
-            x0 = y0 = 0
-            crop = img
-        ch, cw = crop.shape[:2]
-        s = min(1.0, cfg.image_max_side / max(ch, cw))
-        if s < 1.0:
-            crop = cv2.resize(crop, (max(1, round(cw * s)), max(1, round(ch * s))), interpolation=cv2.INTER_AREA)
-        ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(crop), [cv2.IMWRITE_JPEG_QUALITY, cfg.jpeg_quality])
-        if not ok:
-            self.stats["no_image"] += 1
-            return None
-        self.stats["images_encoded"] += 1
-        box = tuple(float(v) for v in ((b[0] - x0) * s, (b[1] - y0) * s, (b[2] - x0) * s, (b[3] - y0) * s))
-        return ReportImage(
-            kinds=(), camera=obs.camera, stamp=float(obs.stamp), seq=int(obs.seq), confidence=float(obs.confidence),
-            range_m=float(obs.range_m), distance_m=float(dist), brightness=float(brightness),
-            sharpness=float(obs.sharpness), box=box, width=int(crop.shape[1]), height=int(crop.shape[0]),
-            jpeg=buf.tobytes(),
-        )
 
     def images_of(self, object_id: str) -> tuple[ReportImage, ...]:
         """The object's current images, deduplicated, each with the kinds it won (IMAGE_KINDS order)."""

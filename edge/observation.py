@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -49,6 +50,7 @@ class Observation:
     brightness: float = float("nan")  # frame mean luma, 0..255
     size_range_m: float = float("nan")  # rough range from the box size and class size (NaN = none)
     extra: dict = field(default_factory=dict)  # ground-truth ids in simulation, debugging
+    crop: Any = None  # edge.comms.PreparedCrop: the crop cut on the detector computer (no image then)
 
     @property
     def g_D(self) -> float:

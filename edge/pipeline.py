@@ -106,18 +106,25 @@ class Pipeline:
 
     def process(self, cam: str, wframe, dets) -> None:
         """One frame's detections (``edge.types.Detections``, or None when the detector rejected the
-        frame) from the window frame ``wframe`` (its ``image`` is the ``CameraFrame``)."""
+        frame) from the window frame ``wframe`` (its ``image`` is the ``CameraFrame``): all stages,
+        :meth:`observe` then :meth:`reconcile`."""
+        self.reconcile(self.observe(cam, wframe, dets))
+
+    def observe(self, cam: str, wframe, dets) -> list:
+        """f2, pose, range and g_size of one frame's detections: ``[(Observation, tag), ...]`` for
+        f3 (the tag is the observer's, None without one). What the detector computer of a split
+        robot (``--role detector``) sends to the mapper."""
         cf = wframe.image
         if dets is None:
             self.count("detector_rejected_frame", detail=f"camera {cam} seq {cf.seq}")
-            return
+            return []
         K = len(dets)
         self.counts.frames += 1
         obs_ = self.observer
         if obs_ is not None:
             obs_.inferred(cam, cf)
         if K == 0:
-            return
+            return []
         cpu = self.cpu
         t0 = time.thread_time()
         cls_cat = self.cls_map[dets.classes]
@@ -132,17 +139,18 @@ class Pipeline:
         if obs_ is not None:
             obs_.f2([tags[k] for k in keep])
         if len(keep) == 0:
-            return
+            return []
         T_wb = self.poses.lookup(dets.stamp)
         if T_wb is None:
             self.count("no_pose", len(keep), detail=f"no odometry at {dets.stamp:.3f} (camera {cam})")
-            return
+            return []
         ranges = self._ranges(cam, dets.stamp, dets.boxes[keep], T_wb)
         t2 = time.thread_time()
         cpu.add("range", t2 - t1)
         camera = self.rig.cameras[cam]
         sz = self.filters.size
         min_pts = self.filters.range.min_points
+        out = []
         for j, k in enumerate(keep):
             label = int(cls_cat[k])
             r = float(ranges["range"][j]) if ranges is not None else math.nan
@@ -158,6 +166,14 @@ class Pipeline:
                 range_points=int(ranges["n_used"][j]) if math.isfinite(r) else 0,
                 image=image, seq=int(cf.seq), sharpness=float(wframe.sharpness), brightness=float(wframe.brightness),
             )
+            out.append((obs, tags[k] if tags is not None else None))
+        return out
+
+    def reconcile(self, observed) -> None:
+        """f3 and the f4 offer of :meth:`observe`'s ``[(Observation, tag), ...]`` (on the mapper
+        computer, observations received from the detector's, with their crops, tags None)."""
+        cpu, obs_ = self.cpu, self.observer
+        for obs, tag in observed:
             t3 = time.thread_time()
             res = self.f3.update(obs)
             t4 = time.thread_time()
@@ -165,7 +181,7 @@ class Pipeline:
             if res.accepted:
                 self.counts.f3 += 1
                 if obs_ is not None:
-                    obs_.f3(tags[k])
+                    obs_.f3(tag)
                 self.f4.offer(res.object_id, obs, res.distance_m)
                 cpu.add("f4", time.thread_time() - t4)
 
