@@ -6,7 +6,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -25,17 +24,10 @@ from edge.sources.base import CameraFrame, Scan
 from edge.types import Detections, Frame
 
 from .test_pipeline import RIG_PATH, make_pipeline
+from .test_transport import free_port
 from ._range_scene import scene
 
 MAPPER = Path(__file__).with_name("_mapper_proc.py")
-
-
-def free_port() -> int:
-    s = socket.socket()
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
 
 
 def moving(p):
