@@ -13,7 +13,7 @@ import torch
 import models
 from earlap.errors import UserError
 from edge.bundle import load_bundle, sha256_file
-from export.build import _check_drop, _Stages
+from export.stagetable import StageTable, check_drop
 from export.cli import main
 from export.onnx_export import ort_session, read_metadata, to_graph_input
 
@@ -192,15 +192,15 @@ def test_failure_midway_leaves_no_bundle(tiny_ckpt, tiny_data, tmp_path, monkeyp
 
 
 def test_max_drop_fails_loudly():
-    st = _Stages((64, 64), 1, 0, None, None, 1, None, progress=False)
+    st = StageTable((64, 64), 1, 0, None, None, 1, None, progress=False)
     st.rows = [
         {"stage": "original", "map50": 0.80, "checked": False},
         {"stage": "pruned", "map50": 0.10, "checked": False},  # before its fine-tune: not a deliverable
         {"stage": "pruned + fine-tune", "map50": 0.795, "checked": True},
     ]
-    _check_drop(st, 1.0)  # 0.5 points: fine
-    _check_drop(st, None)
+    check_drop(st, 1.0)  # 0.5 points: fine
+    check_drop(st, None)
     st.rows.append({"stage": "INT8 cpu", "map50": 0.78, "checked": True})
     with pytest.raises(UserError, match=r"stage .INT8 cpu. has mAP50 0.7800, 2.00 points below the original.s 0.8000 \(--max-drop 1\)"):
-        _check_drop(st, 1.0)
-    _check_drop(st, 2.5)
+        check_drop(st, 1.0)
+    check_drop(st, 2.5)
