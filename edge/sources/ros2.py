@@ -15,10 +15,11 @@ with ``cv2.imdecode`` in that camera's own thread; PointCloud2 float x y z at an
 points dropped; Odometry's ``pose.pose`` as ``T_world_base``.
 
 Threads: one rclpy context, one node and one executor thread per source (:class:`RosNode`). The
-executor only hands each serialized message (``raw=True`` subscriptions) to its stream's bounded
-queue (``depth`` messages: when a reader falls behind, the oldest is dropped and counted); the
-deserialization, conversion and decoding happen in the stream's thread (the daemon's camera /
-LiDAR / odometry threads), so five cameras decode in five threads, as with the other sources.
+executor takes each message (rclpy's deserialization into the Python message; a ``raw=True``
+subscription deserialized later in the stream's thread cost more CPU per frame) and hands it to its stream's bounded queue (``depth`` messages: when a reader
+falls behind, the oldest is dropped and counted); the conversion, the checks and the JPEG / PNG
+decoding happen in the stream's thread (the daemon's camera / LiDAR / odometry threads), so five
+cameras decode in five threads, as with the other sources.
 
 At start (the loader, before anything runs; every refusal is one :class:`UserError` line):
 
@@ -140,7 +141,6 @@ def import_rclpy(where: str):
         import rclpy
         import nav_msgs.msg  # noqa: F401
         import sensor_msgs.msg  # noqa: F401
-        from rclpy.serialization import deserialize_message  # noqa: F401
     except (ImportError, OSError) as exc:
         raise UserError(f"{where}: ROS 2 needs rclpy and the ROS 2 message packages, which are not installed here "
                         f"({exc}); install them with {INSTALL_HINT}") from None
@@ -325,8 +325,8 @@ def camera_info_mismatch(info, model, tol_px: float, tol_dist: float) -> list[st
 
 
 class _TopicStream(Stream):
-    """One topic's messages: the executor thread queues them serialized (:meth:`push`), ``read()``
-    deserializes and converts them in the reading thread."""
+    """One topic's messages: the executor thread queues them (:meth:`push`), ``read()`` converts
+    them in the reading thread."""
 
     restartable = True  # a restart resumes reading the same queue
 
@@ -345,23 +345,18 @@ class _TopicStream(Stream):
                       "rejected_reasons": {}, "largest_stamp_gap_s": 0.0}
 
     # executor thread
-    def push(self, raw: bytes) -> None:
+    def push(self, msg) -> None:
         with self._cond:
             if len(self._q) == self._q.maxlen:  # the oldest goes: the reader is behind, or not reading yet
                 self.stats["dropped" if self.running else "dropped_before_start"] += 1
-            self._q.append(raw)
+            self._q.append(msg)
             self.stats["messages"] += 1
             self._cond.notify()
 
     def peek(self):
-        """The oldest queued message, deserialized (start-up checks), or None; it stays queued."""
+        """The oldest queued message (start-up checks), or None; it stays queued."""
         with self._cond:
-            raw = self._q[0] if self._q else None
-        if raw is None:
-            return None
-        from rclpy.serialization import deserialize_message
-
-        return deserialize_message(raw, self.msg_cls)
+            return self._q[0] if self._q else None
 
     def begin(self) -> None:
         """The run starts: what queued up before it (during the rung measurements) is stale."""
@@ -384,20 +379,13 @@ class _TopicStream(Stream):
             log.warning("ros2 %s %s: %s (counted; further ones are not logged)", self.info.kind, self.topic, message)
 
     def read(self):
-        from rclpy.serialization import deserialize_message
-
         while not self.stopped:
             with self._cond:
                 if not self._q:
                     self._cond.wait(0.1)
                     continue
-                raw = self._q.popleft()
+                msg = self._q.popleft()
             self._seq += 1
-            try:
-                msg = deserialize_message(raw, self.msg_cls)
-            except Exception as exc:  # a publisher with the right type name and another layout
-                self._reject("deserialize", f"cannot deserialize: {exc}")
-                continue
             item = self.convert(msg, self._seq)
             if item is None:
                 continue
@@ -652,7 +640,7 @@ class Ros2Source(SourceLoader):
                 raise UserError(f"{where}: topic {topic} ({what}) is published best effort; a {cfg.qos} subscription "
                                 "never receives it; use qos: sensor_data (or make the publisher reliable)")
 
-        # 2. the subscriptions: serialized messages into each stream's queue
+        # 2. the subscriptions: each message into its stream's queue
         shared = _Shared(node)
         streams: list[_TopicStream] = []
         for name, c in cams.items():
@@ -672,7 +660,7 @@ class Ros2Source(SourceLoader):
                                            odom, Odometry, cfg.depth, shared, cfg.odom_frame, cfg.base_frame))
         for s in streams:
             shared.open_streams.add(id(s))
-            shared.subscriptions.append(node.node.create_subscription(s.msg_cls, s.topic, s.push, qos, raw=True))
+            shared.subscriptions.append(node.node.create_subscription(s.msg_cls, s.topic, s.push, qos))
         infos: dict[str, Any] = {}
         info_subs = []
         if cfg.camera_info != "ignore":
