@@ -139,6 +139,14 @@ class LoggingSection(_Model):
     file: str | None = Field(None, description="also write the log here (relative to --out)")
 
 
+class SplitSection(_Model):
+    """The robot on two computers (``edge run --role detector`` / ``--role mapper``, edge.obswire)."""
+
+    endpoint: str = Field("tcp://127.0.0.1:5600", description="the mapper binds it, the detector connects to it")
+    hwm: int = Field(10000, ge=1, description="observations queued on the detector while the mapper is away")
+    commit_interval_s: float = Field(0.5, gt=0, description="the mapper commits f4's reports this often")
+
+
 class StatusSection(_Model):
     enabled: bool | None = Field(None, description="live status line; null: when stderr is a terminal")
     interval_s: float = Field(1.0, gt=0)
@@ -171,6 +179,7 @@ class DaemonConfig(_Model):
     logging: LoggingSection = Field(default_factory=LoggingSection)
     status: StatusSection = Field(default_factory=StatusSection)
     ros2_outputs: Ros2OutputsConfig = Field(default_factory=Ros2OutputsConfig)
+    split: SplitSection = Field(default_factory=SplitSection)
 
     @field_validator("thresholds")
     @classmethod

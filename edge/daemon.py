@@ -60,9 +60,12 @@ class Daemon:
 
     def __init__(self, cfg: DaemonConfig, config_dir: Path, out_dir: Path, *, duration_s: float | None = None,
                  mode: str | None = None, status: bool | None = None, config_path: str | None = None,
-                 progress: bool = True, install_signals: bool = True):
+                 progress: bool = True, install_signals: bool = True, role: str = "all"):
         if duration_s is not None and not (duration_s > 0 and math.isfinite(duration_s)):
             raise UserError(f"--duration must be a positive number of seconds, got {duration_s}")
+        if role not in ("all", "detector"):
+            raise UserError(f"--role {role!r}: the daemon runs 'all' or 'detector' (a mapper is edge.mapper)")
+        self.role = role
         self.cfg = cfg
         self.config_dir = Path(config_dir)
         self.out_dir = Path(out_dir)
@@ -89,6 +92,7 @@ class Daemon:
         self.gt_score = None
         self.solver = None
         self.forwarder = None
+        self.sender = None  # role detector: edge.obswire.ObservationSender to the mapper
         self.metrics: MetricsServer | None = None
         self.outputs: list = []  # result publishers (edge.ros2_outputs): reports(), detections(), start(), close()
         self.outbox_path: Path | None = None
@@ -125,6 +129,8 @@ class Daemon:
         """Release the detector, sources, solver process and metrics socket (run() does it itself at the end)."""
         for r in self.runners:
             r.close()
+        if self.sender is not None:
+            self.sender.close(linger_s=0.0)
         for part in (self.metrics, self.detector, self.solver, *self.outputs):
             if part is not None:
                 try:
@@ -140,8 +146,13 @@ class Daemon:
         self._open_bundle()
         self._open_sources()
         self._open_pipeline()
-        self._open_outbox()
-        if cfg.transport.enabled:
+        if self.role == "detector":  # f3, f4, the outbox and the link are the mapper's
+            from edge.obswire import ObservationSender
+
+            self.sender = ObservationSender(cfg.split.endpoint, cfg.filters.comms, cfg.split.hwm)
+        else:
+            self._open_outbox()
+        if cfg.transport.enabled and self.role == "all":
             from edge.transport import Forwarder, ForwarderConfig
 
             fwd_cfg = ForwarderConfig(**cfg.transport.model_dump(exclude={"enabled", "flush_timeout_s"}))
@@ -401,15 +412,17 @@ class Daemon:
         self.cpu.register("pipeline")
         # the pipeline yields the CPU to the inference thread when both want it (Linux: nice is per thread)
         lower_priority(self.cfg.threads.pipeline_nice)
-        try:
-            ob = Outbox(self.outbox_path, jsonl_path="auto" if self.cfg.outbox.jsonl else None)
-        except Exception as exc:  # the outbox is where reports become real: without it, stop
-            log.error("pipeline: cannot open the outbox %s (%s); stopping", self.outbox_path, exc)
-            self.count("outbox_failed", detail=str(exc))
-            self.stop_reason = "error"
-            self.stop_event.set()
-            self.cpu.finish()
-            return
+        ob = None
+        if self.sender is None:
+            try:
+                ob = Outbox(self.outbox_path, jsonl_path="auto" if self.cfg.outbox.jsonl else None)
+            except Exception as exc:  # the outbox is where reports become real: without it, stop
+                log.error("pipeline: cannot open the outbox %s (%s); stopping", self.outbox_path, exc)
+                self.count("outbox_failed", detail=str(exc))
+                self.stop_reason = "error"
+                self.stop_event.set()
+                self.cpu.finish()
+                return
         next_poll = time.monotonic() + 0.5
         try:
             while True:
@@ -424,18 +437,23 @@ class Daemon:
                     cam, wframe, dets, t_done = item
                     self.f2d_latency.append(1e3 * (t_done - wframe.image.arrival))
                     try:
-                        self.pipeline.process(cam, wframe, dets)
+                        if self.sender is not None:  # role detector: the observations go to the mapper
+                            self.sender.send(self.pipeline.observe(cam, wframe, dets))
+                        else:
+                            self.pipeline.process(cam, wframe, dets)
                     except Exception:  # a bug on one detection must not stop the pipeline
                         log.exception("pipeline: processing a detection failed")
                         self.count("pipeline_error")
                     for o in self.outputs:
                         o.detections(cam, wframe, dets)
-                if time.monotonic() >= next_poll:
+                if ob is not None and time.monotonic() >= next_poll:
                     self._commit(ob, force=False)
                     next_poll = time.monotonic() + 0.5
-            self._commit(ob, force=True)
+            if ob is not None:
+                self._commit(ob, force=True)
         finally:
-            ob.close()
+            if ob is not None:
+                ob.close()
             self.cpu.finish()
 
     def _commit(self, ob, force: bool) -> None:
@@ -559,6 +577,8 @@ class Daemon:
         flushed = None
         if self.forwarder is not None:
             flushed = self.forwarder.stop(flush_timeout_s=self.cfg.transport.flush_timeout_s)
+        if self.sender is not None:  # the end message: the mapper commits what f4 holds and stops
+            self.sender.close(frames=self.pipeline.counts.frames)
         summary = run_summary(self, self.cpu.snapshot(), flushed, stuck)
         if self.metrics is not None:
             self.metrics.stop()

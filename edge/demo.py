@@ -35,7 +35,7 @@ def main(argv=None) -> int:
         from edge.commands import run as run_cmd
         from edge.rateplan import InfeasiblePlan
 
-        ns = argparse.Namespace(config=args.config, duration=args.duration, out=args.out, mode=args.mode,
+        ns = argparse.Namespace(role="all", config=args.config, duration=args.duration, out=args.out, mode=args.mode,
                                 log_format=None, status=args.status, metrics_port=None, no_metrics=False)
         try:
             return run_cmd.run(ns)

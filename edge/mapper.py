@@ -91,3 +91,84 @@ class Mapper:
     def close(self) -> None:
         self._sock.close(linger=0)
         self._ctx.term()
+
+
+def run_mapper(cfg, config_dir, out_dir, *, duration_s: float | None = None, install_signals: bool = True) -> dict:
+    """``edge run --role mapper``: f3, f4, the outbox and the forwarder of ``cfg`` (a DaemonConfig)
+    around a :class:`Mapper` on ``cfg.split.endpoint``, until the detector's end message, a
+    signal or ``duration_s``; writes ``out_dir/summary.json`` and returns it."""
+    import signal
+    from datetime import datetime, timezone
+    from pathlib import Path
+
+    import numpy as np
+
+    from earlap.atomic import atomic_write_json
+    from edge.comms import CommsFilter
+    from edge.config import resolve_path
+    from edge.logutil import ErrorCounts, setup_logging
+    from edge.outbox import Outbox
+    from edge.pipeline import Pipeline
+    from edge.reconciler import ProcessSolver, Reconciler
+    from edge.runreport import link_summary
+    from edge.transport import Forwarder, ForwarderConfig
+
+    from calib import load_rig
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    setup_logging(cfg.logging.format, cfg.logging.level, out_dir / cfg.logging.file if cfg.logging.file else None)
+    rig = load_rig(resolve_path(cfg.rig, Path(config_dir)))
+    errors = ErrorCounts(log)
+    solver = ProcessSolver(cfg.threads.pipeline_nice) if cfg.filters.reconciler_solver == "process" else None
+    pipe = Pipeline(rig, filters=cfg.filters, cls_map=np.zeros(0, np.int64), thr_cat=np.zeros(0), poses=None,
+                    scans=None, finders={}, f2=None, f3=Reconciler(cfg.filters.reconciler, solver=solver),
+                    f4=CommsFilter(cfg.filters.comms), count=errors.count)
+    outbox_path = out_dir / cfg.outbox.path
+    fw = None
+    if cfg.transport.enabled:
+        fwd = ForwarderConfig(**cfg.transport.model_dump(exclude={"enabled", "flush_timeout_s"}))
+        fw = Forwarder(outbox_path, fwd, base_dir=config_dir)
+    started = datetime.now(timezone.utc).isoformat(timespec="seconds")
+    t0 = time.monotonic()
+    ob = Outbox(outbox_path, jsonl_path="auto" if cfg.outbox.jsonl else None)
+    m = None
+    old = {}
+    try:
+        m = Mapper(cfg.split.endpoint, pipe, ob, forwarder=fw, commit_interval_s=cfg.split.commit_interval_s,
+                   hwm=cfg.split.hwm)
+        if install_signals:
+            def _on_signal(signum, frame):
+                log.info("signal %d: stopping", signum)
+                m.stop()
+
+            old = {s: signal.signal(s, _on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+        if fw is not None:
+            fw.start()
+        log.info("mapper: receiving observations on %s", cfg.split.endpoint)
+        end = m.run(duration_s=duration_s)
+        counts = ob.counts()
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+        if m is not None:
+            m.close()
+        ob.close()
+    flushed = fw.stop(flush_timeout_s=cfg.transport.flush_timeout_s) if fw is not None else None
+    if solver is not None:
+        solver.close()
+    c = pipe.counts
+    summary = {
+        "schema": "earlap-run-summary", "version": 1, "role": "mapper", "started_utc": started,
+        "duration_s": round(time.monotonic() - t0, 3), "stopped_by": "detector_end" if end else "signal_or_duration",
+        "split": {"endpoint": cfg.split.endpoint, **m.stats, "end": end},
+        "stages": {"f3_observations": c.f3, "f3_objects": len(pipe.f3.objects), "f4_reports": c.reports,
+                   "f4_objects_reported": len(pipe.latest)},
+        "reconciler": dict(pipe.f3.stats), "comms": dict(pipe.f4.stats),
+        "reports": {"committed_this_run": c.reports, "outbox": counts, "outbox_path": str(outbox_path),
+                    "forwarder_flushed": flushed, "forwarder": dict(fw.stats) if fw else None,
+                    "link": link_summary(fw)},
+        "errors": errors.snapshot(),
+    }
+    atomic_write_json(out_dir / "summary.json", summary)
+    return summary

@@ -32,7 +32,7 @@ import numpy as np
 from edge.comms import PreparedCrop
 from edge.observation import Observation
 
-__all__ = ["OBS_MAGIC", "encode_observation", "decode_message", "end_message"]
+__all__ = ["OBS_MAGIC", "encode_observation", "decode_message", "end_message", "ObservationSender"]
 
 OBS_MAGIC = b"EARLAP-OBS/1"
 
@@ -98,3 +98,56 @@ def decode_message(frames: list[bytes]) -> Observation | dict:
             T_base_camera=vec("T_base_camera", (4, 4)), crop=crop)
     except (KeyError, TypeError, ValueError) as exc:
         raise ValueError(f"bad observation header: {exc}") from None
+
+
+class ObservationSender:
+    """The detector computer's end: a PUSH socket to the mapper (``split.endpoint``).
+
+    :meth:`send` cuts each observation's crop (f4's, :func:`edge.comms.prepare_crop`) and queues the
+    message without blocking; when ``hwm`` messages are already queued (the mapper away for long)
+    the observation is counted in ``stats["dropped"]`` instead of stalling the pipeline thread.
+    :meth:`close` sends the end message and waits up to ``linger_s`` for the queue to drain."""
+
+    def __init__(self, endpoint: str, comms_config, hwm: int = 10000):
+        import zmq
+
+        self._zmq = zmq
+        self.comms_config = comms_config
+        self.stats = {"sent": 0, "dropped": 0}
+        self._ctx = zmq.Context()
+        self._sock = self._ctx.socket(zmq.PUSH)
+        self._sock.setsockopt(zmq.SNDHWM, int(hwm))
+        try:
+            self._sock.connect(endpoint)
+        except zmq.ZMQError as exc:
+            self._sock.close(linger=0)
+            self._ctx.term()
+            from earlap.errors import UserError
+
+            raise UserError(f"split.endpoint {endpoint!r}: {exc}; give e.g. tcp://MAPPER_HOST:5600") from None
+
+    def send(self, observed) -> None:
+        """``[(Observation, tag), ...]`` from :meth:`edge.pipeline.Pipeline.observe`."""
+        import dataclasses
+
+        from edge.comms import prepare_crop
+
+        for obs, _ in observed:
+            msg = encode_observation(dataclasses.replace(obs, crop=prepare_crop(self.comms_config, obs), image=None))
+            try:
+                self._sock.send_multipart(msg, flags=self._zmq.NOBLOCK)
+                self.stats["sent"] += 1
+            except self._zmq.Again:
+                self.stats["dropped"] += 1
+
+    def close(self, linger_s: float = 10.0, **end_info) -> None:
+        if self._ctx.closed:
+            return
+        zmq = self._zmq
+        try:
+            self._sock.send_multipart(end_message(**{"observations": self.stats["sent"], **end_info}),
+                                      flags=zmq.NOBLOCK)
+        except zmq.Again:
+            pass
+        self._sock.close(linger=int(linger_s * 1000))
+        self._ctx.term()

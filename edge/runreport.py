@@ -193,8 +193,9 @@ def run_summary(d, cpu: dict, flushed, stuck: list[str]) -> dict:
     try:
         from edge.outbox import Outbox
 
-        with Outbox(d.outbox_path, jsonl_path=None) as ob:
-            outbox_counts = ob.counts()
+        if d.outbox_path is not None:  # role detector: no outbox (the mapper's)
+            with Outbox(d.outbox_path, jsonl_path=None) as ob:
+                outbox_counts = ob.counts()
     except Exception as exc:  # the summary must still be written
         outbox_counts = {"error": str(exc)}
     streams = {}
@@ -240,6 +241,10 @@ def run_summary(d, cpu: dict, flushed, stuck: list[str]) -> dict:
         "reconciler": {**p.f3.stats, "solver": "process" if solver is not None else "inline",
                        **({"solver_calls": solver.calls, "solver_fallbacks": solver.fallbacks} if solver else {})},
         "comms": dict(p.f4.stats),
+        "role": d.role,
+        "split": None if d.sender is None else {"endpoint": d.cfg.split.endpoint,
+                                                                   "observations_sent": d.sender.stats["sent"],
+                                                                   "observations_dropped": d.sender.stats["dropped"]},
         "reports": {"committed_this_run": c.reports, "outbox": outbox_counts,
                     "outbox_path": str(d.outbox_path), "forwarder_flushed": flushed,
                     "forwarder": dict(d.forwarder.stats) if d.forwarder else None,

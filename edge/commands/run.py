@@ -1,11 +1,16 @@
 """``edge run``: the on-robot daemon (no config: the synthetic demo).
 
-    edge run [--config daemon.yaml] [--duration S] [--out DIR] [--mode strict|best-effort]
-             [--log-format text|json] [--status | --no-status] [--metrics-port N]
+    edge run [--config daemon.yaml] [--role all|detector|mapper] [--duration S] [--out DIR]
+             [--mode strict|best-effort] [--log-format text|json] [--status | --no-status] [--metrics-port N]
 
 Everything is validated before anything starts (one-line error, exit 2); the rate plan is
 measured and printed; strict mode refuses an infeasible plan (exit 2). At the end
 ``DIR/summary.json`` and a digest on stdout. SIGINT / SIGTERM stop gracefully (outbox flushed).
+
+``--role detector`` runs the cameras, the detector, f1, f2, the pose and the LiDAR range and sends
+each observation (with the crop f4 may attach) to ``split.endpoint``; ``--role mapper`` receives
+them there and runs f3, f4, the outbox and the forwarder, until the detector's end message
+(the paper's two computers; ``--role all``, the default, is one process).
 """
 
 from __future__ import annotations
@@ -18,6 +23,9 @@ from pathlib import Path
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", metavar="YAML", help="daemon.yaml (default: the synthetic demo, edge/config/demo.yaml)")
+    p.add_argument("--role", choices=["all", "detector", "mapper"], default="all",
+                   help="all (one process, default), detector (up to the observations, sent to split.endpoint) or "
+                        "mapper (f3, f4, outbox and link, from split.endpoint)")
     p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: until SIGINT/SIGTERM)")
     p.add_argument("--out", metavar="DIR", help="outbox, logs and summary.json (default: ./edge-out/<time>)")
     p.add_argument("--mode", choices=["strict", "best-effort"], help="override the config's mode")
@@ -61,7 +69,21 @@ def run(args) -> int:
 
     cfg, cdir, cpath = load(args)
     out = Path(args.out).expanduser() if args.out else default_out()
-    d = Daemon(cfg, cdir, out, duration_s=args.duration, mode=args.mode, status=args.status, config_path=cpath)
+    if args.role == "mapper":
+        import json
+
+        from edge.mapper import run_mapper
+
+        if args.duration is not None and not args.duration > 0:
+            from earlap.errors import UserError
+
+            raise UserError(f"--duration must be a positive number of seconds, got {args.duration}")
+        s = run_mapper(cfg, cdir, out, duration_s=args.duration)
+        print(json.dumps({k: s[k] for k in ("role", "stopped_by", "split", "stages")}))
+        print(f"summary: {out / 'summary.json'}")
+        return 0
+    d = Daemon(cfg, cdir, out, duration_s=args.duration, mode=args.mode, status=args.status, config_path=cpath,
+               role=args.role)
     d.open()
     try:
         d.plan(echo=lambda line: print(line, file=sys.stderr))

@@ -213,6 +213,11 @@ status:
   enabled: null                 # live status line; null: when stderr is a terminal
   interval_s: 1.0
 
+split:                          # the robot on two computers: edge run --role detector | mapper (docs/pipeline.md)
+  endpoint: tcp://127.0.0.1:5600  # the mapper binds it, the detector connects (tcp://MAPPER_HOST:5600)
+  hwm: 10000                    # observations queued on the detector while the mapper is away
+  commit_interval_s: 0.5        # the mapper commits f4's reports this often
+
 ros2_outputs:                   # results on ROS 2 topics (needs the [ros2] extra; docs/sources.md); topic null: off
   enabled: false
   domain_id: null               # null: ROS_DOMAIN_ID (or 0)

@@ -24,6 +24,7 @@ from edge.sources.base import CameraFrame, Scan
 from edge.types import Detections, Frame
 
 from .test_pipeline import RIG_PATH, make_pipeline
+from .test_daemon import kit, make  # noqa: F401 (kit is a fixture)
 from .test_transport import free_port
 from ._range_scene import scene
 
@@ -144,3 +145,40 @@ def test_two_processes_give_the_reports_of_one(tmp_path):
     assert stats["end"] == {"end": True, "observations": sent} and stats["f3"] == one.counts.f3
     a, b = reports_of(tmp_path / "one.db"), reports_of(tmp_path / "two.db")
     assert len(a) == len(one.f3.objects) and a == b  # headers (all but the creation time) and every JPEG byte
+
+
+EDGE = Path(sys.executable).parent / "edge"
+
+
+def test_detector_and_mapper_as_two_edge_run_processes(kit, tmp_path):
+    """`edge run --role mapper` and `edge run --role detector` on the same config, two processes:
+    every observation the detector sent is reconciled by the mapper, whose outbox holds the
+    reports; the detector has no outbox; the mapper stops on the detector's end message."""
+    ep = f"tcp://127.0.0.1:{free_port()}"
+    cfg = make(kit, tmp_path, rate={"extra": {"enabled": False}}, split={"endpoint": ep, "commit_interval_s": 0.2},
+               filters={"color": {"enabled": False}, "comms": {"min_observations": 1}})
+    mapper = subprocess.Popen([str(EDGE), "run", "--role", "mapper", "--config", str(cfg), "--out",
+                               str(tmp_path / "mapper"), "--duration", "120"], stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True)
+    try:
+        det = subprocess.run([str(EDGE), "run", "--role", "detector", "--config", str(cfg), "--out",
+                              str(tmp_path / "detector"), "--duration", "4", "--no-metrics"], capture_output=True,
+                             text=True, timeout=300)
+        assert det.returncode == 0, det.stderr[-3000:]
+        out, err = mapper.communicate(timeout=120)
+    finally:
+        if mapper.poll() is None:
+            mapper.kill()
+    assert mapper.returncode == 0, err[-3000:]
+    d = json.loads((tmp_path / "detector" / "summary.json").read_text())
+    m = json.loads((tmp_path / "mapper" / "summary.json").read_text())
+    assert d["role"] == "detector" and d["reports"]["outbox"] is None and not (tmp_path / "detector" / "outbox.db").exists()
+    sent = d["split"]["observations_sent"]
+    assert sent == d["stages"]["f2_kept"] > 0 and d["split"]["observations_dropped"] == 0
+    assert m["role"] == "mapper" and m["stopped_by"] == "detector_end"
+    assert m["split"]["observations"] == sent == m["split"]["end"]["observations"] and m["split"]["bad_messages"] == 0
+    assert m["stages"]["f3_observations"] > 0 and m["stages"]["f4_reports"] >= m["stages"]["f3_objects"] >= 1
+    assert m["reports"]["outbox"]["pending"] == m["stages"]["f4_objects_reported"]
+    with Outbox(tmp_path / "mapper" / "outbox.db", jsonl_path=None) as ob:
+        r = ob.get(*max(ob.keys()))
+        assert r.robot_id == "test" and r.images and r.images[0].jpeg[:2] == b"\xff\xd8"
