@@ -1,23 +1,10 @@
-"""``edge-export speed``: the export's CPU speed figure, side by side in one run (random weights).
-
-Builds, from one randomly initialized model (He-normal convolutions, so activations stay O(1) as
-in a trained network; latency does not depend on the values):
-
-* ``fp32-silu``   the unpruned SiLU FP32 graph, float NCHW input: what upstream's export gives (the
-                  baseline);
-* ``fp32-relu``   the same with ReLU;
-* ``cpu-relu``    unpruned ReLU, the ``cpu`` INT8 form (U8S8 QDQ);
-* ``cpu-pruned``  pruned (``--prune-size``, ``--round-to``) + ReLU, ``cpu`` INT8, float input;
-* ``cpu-pruned-img``  the same with the uint8 image input (first QuantizeLinear folded away);
-* ``cpu-pruned-pt``   per-tensor weight scales instead of per-channel;
-* ``cpu-pruned-img-pt``  image input and per-tensor weight scales;
-* ``cpu-pruned-img-d8``  image input, Detect output convs fully int8 (``--int8-detect int8``);
-* ``trt-pruned``  the ``tensorrt`` INT8 form, run on the CPU (for reference: not what it is for);
-
-then times them interleaved (one run of each in turn, ``--runs`` rounds) with ``--threads``
-onnxruntime threads, and prints/writes a Markdown table: graph-only latency and "frame to output"
-latency (float-input graphs pay the host conversion of a letterboxed uint8 frame to float NCHW,
-measured the same way).
+"""``edge-export speed``: the export's CPU speed figure, side by side in one run. From one
+randomly initialized model (export.pipeline's He-normal weights: latency does not depend on the
+values) it makes the graphs of :data:`VARIANTS` (name -> export.pipeline.GraphSpec: unpruned SiLU
+FP32 as upstream exports it, the baseline; ReLU; the pruned ReLU model in the ``cpu`` INT8 form
+with per-channel or per-tensor weights, float or image input, Detect fully int8; the ``tensorrt``
+form for reference) through export.pipeline, times them interleaved with onnxruntime and prints a
+Markdown table of graph-only and "frame to output" latency (docs/export.md, "speed").
 """
 
 from __future__ import annotations
@@ -30,9 +17,23 @@ from pathlib import Path
 import numpy as np
 
 from earlap.errors import UserError
+from export.pipeline import GraphSpec
+from export.quantize import Precision
 
-VARIANTS = ("fp32-silu", "fp32-relu", "cpu-relu", "cpu-pruned", "cpu-pruned-img", "cpu-pruned-pt", "cpu-pruned-img-pt",
-            "cpu-pruned-img-d8", "trt-pruned")
+#: variant name -> the graph. Models: ``silu`` (unpruned, as built), ``relu`` (unpruned, swapped),
+#: ``pruned`` (the ReLU model pruned with ``--prune-size``/``--round-to``); float NCHW RGB input
+#: unless ``image_input`` (uint8 NHWC; the cpu forms' first QuantizeLinear folded away).
+VARIANTS: dict[str, GraphSpec] = {
+    "fp32-silu": GraphSpec("silu"),
+    "fp32-relu": GraphSpec("relu"),
+    "cpu-relu": GraphSpec("relu", "cpu"),
+    "cpu-pruned": GraphSpec("pruned", "cpu"),
+    "cpu-pruned-img": GraphSpec("pruned", "cpu", image_input=True),
+    "cpu-pruned-pt": GraphSpec("pruned", "cpu", per_channel=False),
+    "cpu-pruned-img-pt": GraphSpec("pruned", "cpu", image_input=True, per_channel=False),
+    "cpu-pruned-img-d8": GraphSpec("pruned", "cpu", image_input=True, precision=Precision("int8", "int8")),
+    "trt-pruned": GraphSpec("pruned", "tensorrt"),
+}
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -52,80 +53,39 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0)
 
 
-def _he_init(model, seed: int) -> None:
-    import torch
-
-    g = torch.Generator().manual_seed(seed)
-    with torch.no_grad():
-        for m in model.modules():
-            if isinstance(m, torch.nn.Conv2d):
-                fan_in = m.in_channels // m.groups * m.kernel_size[0] * m.kernel_size[1]
-                m.weight.copy_(torch.randn(m.weight.shape, generator=g) * (2.0 / fan_in) ** 0.5)
+def check_variants(names) -> list[str]:
+    """The variant names, each one of :data:`VARIANTS` (else a one-line UserError naming the first unknown one)."""
+    names = list(names)
+    bad = [v for v in names if v not in VARIANTS]
+    if bad or not names:
+        what = f"unknown variant {bad[0]!r}" if bad else "no variants given"
+        raise UserError(f"--variants: {what}; known: {', '.join(VARIANTS)}")
+    return names
 
 
 def build_variants(names, cfg, nc, imgsz, work: Path, prune_size, round_to, calib_images, seed, log=print) -> dict:
-    import models
-    from export import quantize as qz
-    from export.activation import swap_to_relu
-    from export.calibration import CalibrationReader
-    from export.onnx_export import attach_image_input, export_core, prepare_for_export, save_onnx
-    from export.prune import count_params, prune_to_target
+    """The graphs of the variants ``names`` in ``work`` (reused when present), made by
+    ``export.pipeline.model_graph`` from one random model; returns ``{"paths": {name: Path},
+    "info": {"params_unpruned", "pruned"?}}``."""
+    from export import pipeline
+    from export.prune import count_params
 
+    names = check_variants(names)
     w, h = imgsz
-    base = models.build_model(cfg, nc=nc, act="silu")
-    _he_init(base, seed)
-    base.eval()
-    relu, _ = swap_to_relu(base)
-    rng = np.random.default_rng(seed)
-    frames = rng.integers(0, 256, size=(calib_images, h, w, 3), dtype=np.uint8)
+    base = pipeline.random_model(cfg, nc, seed)
+    relu, _ = pipeline.swap(base)
+    family = {"silu": base, "relu": relu}
     info = {"params_unpruned": count_params(base)}
+    if any(VARIANTS[n].model == "pruned" for n in names):
+        res = pipeline.prune(relu, size=prune_size, round_to=round_to, progress=False)
+        family["pruned"] = res.model.eval()
+        info["pruned"] = res.as_dict()
+    frames = np.random.default_rng(seed).integers(0, 256, size=(calib_images, h, w, 3), dtype=np.uint8)
     paths = {}
-    pruned = None
-
-    def core(model, tag):
-        p = work / f"{tag}-core.onnx"
-        if not p.exists():
-            save_onnx(export_core(prepare_for_export(model), imgsz), p)
-        return p
-
-    def quant(model, tag, target, per_channel=True, precision=None):
-        c = core(model, tag)
-        cache = work / f"{tag}-ranges.json"
-        if not cache.exists():
-            qz.calibration_cache(c, CalibrationReader(frames), cache, qz.OP_TYPES)
-        return qz.quantize_core(c, None, target, cache, precision or qz.Precision(), per_channel_cpu=per_channel)
-
     for name in names:
         t0 = time.time()
-        p = work / f"{name}.onnx"
-        if name.endswith("pruned") or "pruned-" in name:
-            if pruned is None:
-                res = prune_to_target(relu, size=prune_size, round_to=round_to, progress=False)
-                pruned = res.model.eval()
-                info["pruned"] = res.as_dict()
-        if not p.exists():
-            if name == "fp32-silu":
-                save_onnx(export_core(prepare_for_export(base), imgsz), p)
-            elif name == "fp32-relu":
-                save_onnx(export_core(prepare_for_export(relu), imgsz), p)
-            elif name == "cpu-relu":
-                save_onnx(quant(relu, "relu", "cpu"), p)
-            elif name == "cpu-pruned":
-                save_onnx(quant(pruned, "pruned", "cpu"), p)
-            elif name == "cpu-pruned-img":
-                save_onnx(attach_image_input(quant(pruned, "pruned", "cpu"), fold_first_q=True), p)
-            elif name == "cpu-pruned-pt":
-                save_onnx(quant(pruned, "pruned", "cpu", per_channel=False), p)
-            elif name == "cpu-pruned-img-pt":
-                save_onnx(attach_image_input(quant(pruned, "pruned", "cpu", per_channel=False), fold_first_q=True), p)
-            elif name == "cpu-pruned-img-d8":
-                q = quant(pruned, "pruned", "cpu", precision=qz.Precision("int8", "int8"))
-                save_onnx(attach_image_input(q, fold_first_q=True), p)
-            elif name == "trt-pruned":
-                save_onnx(quant(pruned, "pruned", "tensorrt"), p)
-            else:
-                raise UserError(f"--variants: unknown variant {name!r}; known: {', '.join(VARIANTS)}")
-        paths[name] = p
+        spec = VARIANTS[name]
+        paths[name] = pipeline.model_graph(spec, family[spec.model], (w, h), work, frames=frames, path=work / f"{name}.onnx")
         log(f"built {name} ({time.time() - t0:.0f} s)")
     return {"paths": paths, "info": info}
 
@@ -175,10 +135,7 @@ def run(args) -> int:
     from export.onnx_export import ort_session
     from export.report import interleaved_latency
 
-    names = [v.strip() for v in args.variants.split(",") if v.strip()]
-    bad = [v for v in names if v not in VARIANTS]
-    if bad or not names:
-        raise UserError(f"--variants: unknown {bad}; known: {', '.join(VARIANTS)}")
+    names = check_variants(v.strip() for v in args.variants.split(",") if v.strip())
     if args.runs < 1:
         raise UserError("--runs must be >= 1")
     w, h = args.imgsz
