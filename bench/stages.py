@@ -1,54 +1,10 @@
-"""Detector stages side by side: every export stage of one model, timed in one run.
-
-The stages (:data:`STAGES`), all built with export/'s own functions from one model:
-
-========================  =====================================================================
-``fp32-silu``             the unpruned SiLU model, FP32, float NCHW RGB input: what upstream's
-                          ONNX export gives (the baseline of every speed-up)
-``pruned``                channel-pruned (``export.prune.prune_to_target``, ``--prune-size``,
-                          ``--round-to``), still SiLU, FP32
-``relu``                  pruned + SiLU->ReLU (``export.activation.swap_to_relu``), FP32
-``relu-img``              the same with the uint8 NHWC image input (cast/scale/transpose inside
-                          the graph): the FP32 graph a bundle ships, the Detector's fallback
-``int8-trt``              the ``tensorrt`` INT8 form (symmetric int8 QDQ), run on the CPU for
-                          reference: it is what TensorRT needs, not what a CPU runs fast
-``int8-cpu``              the ``cpu`` INT8 form U8S8 (QDQ), float input
-``int8-cpu-img``          the same with the uint8 NHWC image input (cast/scale/transpose inside
-                          the graph, the first QuantizeLinear folded away): the deployable graph
-                          on CPUs with VNNI
-``int8-cpu-rr-img``       the ``cpu`` form U8S8 with 7-bit weights (``reduce_range``), image input
-``int8-cpu-u8u8-img``     the ``cpu`` form U8U8, image input
-``int8-cpu-s8s8-img``     the ``cpu`` form S8S8, image input (int8 activations: the first
-                          QuantizeLinear is not folded, its zero point is not uint8)
-========================  =====================================================================
-
-The ReLU-based stages take BGR (the R/B swap is folded into the first convolution by
-``export.onnx_export.prepare_for_export(..., "bgr")``, as the bundles do); latency does not
-depend on the channel order. Weights are random (He-normal, ``export.speed``'s initialization:
-activations stay O(1) as in a trained network) unless ``--weights`` gives a checkpoint; latency
-does not depend on the values. INT8 ranges come from MinMax calibration on ``calib_images``
-frames (random smooth frames, or the dataset's train images with ``--data``).
-
-Timing (:func:`time_interleaved`): for one thread count and batch, every graph gets its own
-onnxruntime CPU session (intra-op threads = the thread count, one inter-op thread, spinning off
-as in the daemon), one warm-up run, then rounds in which each graph runs once in turn, so load
-from other processes hits every stage alike. The number of rounds fits a time budget between
-``min_runs`` and ``max_runs``. Each row reports p50/p90/p99 over the rounds, throughput
-(batch / p50), GMACs (convolution multiply-accumulates, ``models.info``), achieved GMAC/s and its
-share of the measured peak (``bench.peaks``), file size, and for float-input graphs the host
-conversion of letterboxed uint8 frames to float NCHW that a deployment pays on top ("frame to
-output").
-
-INT8 forms and the host (:mod:`edge.isa`): every INT8 row names its form and whether that form
-computes exactly what its graph says on the instruction sets it ran on (``exact_here``,
-``edge.isa.exact_forms``; on x86 without VNNI U8S8 and S8S8 may saturate VPMADDUBSW's int16
-pairs). A form that is not exact here is still timed, its ratio is informative, but it is never
-the pick. :func:`detector_picks` gives, per model, size, threads and batch, the row the
-Detector's ``cpu`` target would choose: the fastest of the FP32 image-input graph and the INT8
-image-input forms that are exact here and right for this CPU (``edge.isa.form_isa``, the label a
-bundle gives the form), with its speed-up over ``fp32-silu``, what pruning + ReLU and INT8 each
-contribute, and the per-MAC ceiling of INT8 over FP32 on this kernel class
-(:func:`int8_ceiling`).
+"""The detector-stage tables of ``edge-bench``: which graphs the stages are (:data:`STAGE_SPECS`,
+every export stage of one model from the unpruned SiLU FP32 graph upstream's export gives, the
+baseline, to each INT8 form with the uint8 image input), building them once per input size and
+batch into a work folder through export.pipeline (:class:`GraphBuilder`), and turning their
+interleaved timings (bench.timing) into table rows with speed-ups, shares of the measured peak and
+each INT8 form's exactness on this CPU (:func:`stage_rows`) and the graph the Detector's cpu
+target would pick (:func:`detector_picks`). docs/bench.md, "Detector stages", has the table.
 """
 
 from __future__ import annotations
@@ -61,29 +17,51 @@ from pathlib import Path
 
 import numpy as np
 
-from bench.stats import summarize
+from bench.timing import host_conversion_ms, random_frames, session, time_interleaved
 from earlap.errors import UserError
+from export import pipeline
+from export.pipeline import GraphSpec
 
 log = logging.getLogger(__name__)
 
-__all__ = ["STAGES", "STAGE_LABELS", "STAGE_FORMS", "DEPLOYABLE", "FP32_DEPLOYABLE", "BuiltGraph", "GraphBuilder",
-           "time_interleaved", "host_conversion_ms", "stage_rows", "paired_ratio", "detector_picks", "int8_ceiling", "isa_record",
-           "random_frames", "session", "BASELINE"]
+__all__ = ["STAGES", "STAGE_SPECS", "STAGE_LABELS", "STAGE_FORMS", "DEPLOYABLE", "FP32_DEPLOYABLE", "BuiltGraph",
+           "GraphBuilder", "time_interleaved", "host_conversion_ms", "stage_rows", "paired_ratio", "detector_picks",
+           "int8_ceiling", "isa_record", "random_frames", "session", "BASELINE"]
 
-#: stage key -> (label, model, precision, target, image input)
-STAGES: dict[str, tuple[str, str, str, str | None, bool]] = {
-    "fp32-silu": ("FP32 SiLU (upstream-equivalent export)", "base", "fp32", None, False),
-    "pruned": ("pruned, FP32 SiLU", "pruned", "fp32", None, False),
-    "relu": ("pruned + ReLU, FP32", "relu", "fp32", None, False),
-    "relu-img": ("pruned + ReLU, FP32, uint8 image input", "relu", "fp32", None, True),
-    "int8-trt": ("pruned + ReLU, INT8 tensorrt form (QDQ s8s8)", "relu", "int8", "tensorrt", False),
-    "int8-cpu": ("pruned + ReLU, INT8 cpu form (QDQ U8S8)", "relu", "int8", "cpu", False),
-    "int8-cpu-img": ("pruned + ReLU, INT8 cpu form U8S8, uint8 image input", "relu", "int8", "cpu", True),
-    "int8-cpu-rr-img": ("pruned + ReLU, INT8 cpu form U8S8 7-bit weights, uint8 image input", "relu", "int8", "cpu", True),
-    "int8-cpu-u8u8-img": ("pruned + ReLU, INT8 cpu form U8U8, uint8 image input", "relu", "int8", "cpu", True),
-    "int8-cpu-s8s8-img": ("pruned + ReLU, INT8 cpu form S8S8, uint8 image input", "relu", "int8", "cpu", True),
+#: stage key -> the graph. Models: ``base`` (unpruned SiLU), ``pruned`` (channel-pruned with
+#: ``--prune-size``/``--round-to``, still SiLU), ``relu`` (pruned + SiLU->ReLU); the ReLU graphs
+#: take BGR (the swap folded into the first convolution, as bundles do).
+STAGE_SPECS: dict[str, GraphSpec] = {
+    "fp32-silu": GraphSpec("base"),
+    "pruned": GraphSpec("pruned"),
+    "relu": GraphSpec("relu", channels="bgr"),
+    "relu-img": GraphSpec("relu", image_input=True, channels="bgr"),
+    "int8-trt": GraphSpec("relu", "tensorrt", channels="bgr"),
+    "int8-cpu": GraphSpec("relu", "cpu", channels="bgr"),
+    "int8-cpu-img": GraphSpec("relu", "cpu", image_input=True, channels="bgr"),
+    "int8-cpu-rr-img": GraphSpec("relu", "cpu", "u8s8_rr", image_input=True, channels="bgr"),
+    "int8-cpu-u8u8-img": GraphSpec("relu", "cpu", "u8u8", image_input=True, channels="bgr"),
+    "int8-cpu-s8s8-img": GraphSpec("relu", "cpu", "s8s8", image_input=True, channels="bgr"),
 }
-STAGE_LABELS = {k: v[0] for k, v in STAGES.items()}
+STAGE_LABELS = {
+    "fp32-silu": "FP32 SiLU (upstream-equivalent export)",
+    "pruned": "pruned, FP32 SiLU",
+    "relu": "pruned + ReLU, FP32",
+    "relu-img": "pruned + ReLU, FP32, uint8 image input",
+    "int8-trt": "pruned + ReLU, INT8 tensorrt form (QDQ s8s8)",
+    "int8-cpu": "pruned + ReLU, INT8 cpu form (QDQ U8S8)",
+    "int8-cpu-img": "pruned + ReLU, INT8 cpu form U8S8, uint8 image input",
+    "int8-cpu-rr-img": "pruned + ReLU, INT8 cpu form U8S8 7-bit weights, uint8 image input",
+    "int8-cpu-u8u8-img": "pruned + ReLU, INT8 cpu form U8U8, uint8 image input",
+    "int8-cpu-s8s8-img": "pruned + ReLU, INT8 cpu form S8S8, uint8 image input",
+}
+#: stage key -> (label, model, precision, target, image input): the specs as the tables read them
+STAGES: dict[str, tuple[str, str, str, str | None, bool]] = {
+    k: (STAGE_LABELS[k], s.model, "int8" if s.int8 else "fp32", s.target if s.int8 else None, s.image_input)
+    for k, s in STAGE_SPECS.items()
+}
+#: the channel order of each model's core graphs
+MODEL_CHANNELS = {s.model: s.channels for s in STAGE_SPECS.values()}
 BASELINE = "fp32-silu"
 #: INT8 stage -> its form (edge.isa.INT8_FORMS). The tensorrt form runs on the CPU as S8S8 does
 #: (int8 activations and weights; onnxruntime shifts the activations to uint8 on x86), so its
@@ -130,33 +108,14 @@ class BuiltGraph:
         return self.path.stat().st_size / 1e6
 
 
-def random_frames(n: int, w: int, h: int, seed: int = 0) -> np.ndarray:
-    """(n, h, w, 3) uint8 smooth random BGR frames (camera-like statistics, fixed seed)."""
-    import cv2
-
-    rng = np.random.default_rng(seed)
-    out = np.empty((n, h, w, 3), np.uint8)
-    for i in range(n):
-        small = rng.integers(0, 256, (max(h // 16, 2), max(w // 16, 2), 3), dtype=np.uint8)
-        img = cv2.resize(small, (w, h), interpolation=cv2.INTER_CUBIC)
-        noise = rng.integers(-6, 7, img.shape, dtype=np.int16)
-        out[i] = np.clip(img.astype(np.int16) + noise, 0, 255).astype(np.uint8)
-    return out
-
-
-def session(path, threads: int):
-    """An onnxruntime CPU session as the daemon opens one (``ort_session``: the robot's session
-    options, spinning off; setting it again here only made onnxruntime warn for every session)."""
-    from export.onnx_export import ort_session
-
-    return ort_session(path, threads=int(threads))
-
-
 class GraphBuilder:
     """Builds (once, into ``work``) the stage graphs of one model at any input size and batch.
 
     ``weights``: a checkpoint for ``models.load_model`` (else ``cfg`` with random He-normal
     weights). ``data``: a data.yaml whose train images calibrate INT8 (else random frames).
+    Files are named by the model, the settings (:attr:`tag`), the size and the batch, so a reused
+    ``work`` folder only ever serves graphs of the same settings; parameters, GMACs and the pruning
+    result are kept beside them (``<tag>-numbers.json``) so that timing cached graphs rebuilds no model.
     """
 
     def __init__(self, cfg: str, work: Path, *, nc: int = 7, weights: str | None = None, prune_size: float = 0.225,
@@ -223,33 +182,25 @@ class GraphBuilder:
 
     # ------------------------------------------------------------------ models
     def model(self, key: str):
+        """The stage model ``key`` (``base``, ``pruned``, ``relu``), made once with export.pipeline's stages."""
         if key in self._models:
             return self._models[key]
         t0 = time.perf_counter()
         if key == "base":
-            import models
-
             if self.weights:
-                m = models.load_model(self.weights)
+                m = pipeline.load(self.weights)
                 if m.act != "silu":
                     self.echo(f"note: {self.weights} is a {m.act} model; the 'fp32-silu' stage is that model as it is")
                 self.cfg = str(m.cfg.get("name", self.cfg))
+                m.eval()
             else:
-                from export.speed import _he_init
-
-                m = models.build_model(self.cfg, nc=self.nc, act="silu")
-                _he_init(m, self.seed)
-            m.eval()
+                m = pipeline.random_model(self.cfg, self.nc, self.seed)
         elif key == "pruned":
-            from export.prune import prune_to_target
-
-            res = prune_to_target(self.model("base"), size=self.prune_size, round_to=self.round_to, progress=self.progress)
+            res = pipeline.prune(self.model("base"), size=self.prune_size, round_to=self.round_to, progress=self.progress)
             self.prune_info = res.as_dict()
             m = res.model.eval()
         elif key == "relu":
-            from export.activation import swap_to_relu
-
-            m, _ = swap_to_relu(self.model("pruned"))
+            m, _ = pipeline.swap(self.model("pruned"))
             m.eval()
         else:
             raise KeyError(key)
@@ -273,16 +224,10 @@ class GraphBuilder:
         return self.work / f"{self.tag}-{imgsz[0]}x{imgsz[1]}-b{batch}-{what}.onnx"
 
     def _core(self, key: str, imgsz, batch: int) -> Path:
-        """The FP32 core graph (float NCHW input) of a model, exported once."""
+        """The FP32 core graph (float NCHW input) of a model, exported once (export.pipeline.core_file)."""
         p = self._name(f"{key}-core", imgsz, batch)
         if not p.exists():
-            from export.onnx_export import export_core, prepare_for_export, save_onnx
-
-            t0 = time.perf_counter()
-            channels = "bgr" if key == "relu" else "rgb"
-            prepared = prepare_for_export(self.model(key), channels)
-            save_onnx(export_core(prepared, imgsz, batch=batch), p)
-            self.build_s[p.name] = time.perf_counter() - t0
+            pipeline.core_file(self.model(key), p, imgsz, batch=batch, channels=MODEL_CHANNELS[key], timings=self.build_s)
         return p
 
     def calibration_frames(self, imgsz) -> np.ndarray:
@@ -297,126 +242,45 @@ class GraphBuilder:
     def _ranges(self, imgsz) -> Path:
         """MinMax ranges of the ReLU core at batch 1 (the batch-5 graphs reuse them: same tensor names)."""
         cache = self.work / f"{self.tag}-{imgsz[0]}x{imgsz[1]}-ranges.json"
-        if not cache.exists():
-            from export import quantize as qz
-            from export.calibration import CalibrationReader
-
-            t0 = time.perf_counter()
-            core = self._core("relu", imgsz, 1)
-            reader = CalibrationReader(self.calibration_frames(imgsz), input_format="float32_nchw", channels="bgr")
-            tmp = cache.with_name(cache.name + ".tmp")
-            qz.calibration_cache(core, reader, tmp, qz.OP_TYPES)
-            os.replace(tmp, cache)
-            self.build_s[cache.name] = time.perf_counter() - t0
-        return cache
+        return pipeline.calibrate(lambda: self._core("relu", imgsz, 1), lambda: self.calibration_frames(imgsz), cache,
+                                  channels=MODEL_CHANNELS["relu"], timings=self.build_s)
 
     def graph(self, stage: str, imgsz, batch: int = 1) -> BuiltGraph:
         """The stage's graph at ``imgsz`` (W, H) and static ``batch``, built if not yet in ``work``.
 
-        FP32 stages are the model's core graph itself (``relu-img``: with the uint8 image input
-        attached); INT8 stages its quantized copy in the stage's form (``export.quantize.quantize_core``);
-        the image stages the quantized graph with the uint8 image input attached, the first
-        QuantizeLinear folded away where its zero point is uint8 (not S8S8). Every file is written
-        atomically, so an interrupted build never leaves a graph that a reused cache would trust."""
+        ``export.pipeline.graph_file`` makes it from the stage's spec: FP32 stages are the model's
+        core graph itself (``relu-img``: with the uint8 image input attached); INT8 stages its
+        quantized copy in the stage's form, kept as ``q-<target>[-<form>]`` (the U8S8 files keep
+        their old names: a cache of an earlier run stays valid), which the image stages share,
+        with the uint8 image input attached (the first QuantizeLinear folded away where its zero
+        point is uint8, not S8S8). Every file is written atomically, so an interrupted build never
+        leaves a graph that a reused cache would trust."""
         if stage not in STAGES:
             raise UserError(f"unknown stage {stage!r}; known: {', '.join(STAGES)}")
-        label, key, precision, target, image = STAGES[stage]
-        form = STAGE_FORMS.get(stage)
+        spec = STAGE_SPECS[stage]
+        key = spec.model
         imgsz = (int(imgsz[0]), int(imgsz[1]))
-        if target is None:
-            p = self._core(key, imgsz, batch)
-            if image:
-                p = self._with_image_input(p, self._name(f"{key}-image", imgsz, batch), fold=False)
+
+        def core():
+            return self._core(key, imgsz, batch)
+
+        if not spec.int8:
+            p = core()
+            if spec.image_input:
+                p = pipeline.graph_file(spec, self._name(f"{key}-image", imgsz, batch), p, timings=self.build_s)
         else:
-            from export.onnx_export import save_onnx
-
-            # the U8S8 files keep their old names (a --cache of an earlier run stays valid)
-            what = f"q-{target}" if target != "cpu" or form == "u8s8" else f"q-{target}-{form}"
-            p = self._name(what, imgsz, batch)
-            if not p.exists():
-                from export import quantize as qz
-
-                ranges = self._ranges(imgsz)
-                core = self._core(key, imgsz, batch)
-                t0 = time.perf_counter()
-                kw = {"form": form} if target == "cpu" else {}
-                save_onnx(qz.quantize_core(core, None, target, ranges, qz.Precision(), **kw), p)
-                self.build_s[p.name] = time.perf_counter() - t0
-            if image:
-                p = self._with_image_input(p, self._name(f"{what}-image", imgsz, batch), fold=form != "s8s8")
+            what = f"q-{spec.target}" if spec.target != "cpu" or spec.cpu_form == "u8s8" else f"q-cpu-{spec.cpu_form}"
+            q = self._name(what, imgsz, batch)
+            ranges = lambda: self._ranges(imgsz)  # noqa: E731
+            if spec.image_input:
+                p = pipeline.graph_file(spec, self._name(f"{what}-image", imgsz, batch), core, ranges, quantized=q,
+                                        timings=self.build_s)
+            else:
+                p = pipeline.graph_file(spec, q, core, ranges, timings=self.build_s)
         params, gmacs = self.model_numbers(key, imgsz)
-        return BuiltGraph(stage, self.cfg, imgsz, batch, p, precision, "uint8_nhwc" if image else "float32_nchw",
-                          "bgr" if key == "relu" else "rgb", params, gmacs, "relu" if key == "relu" else "silu", label,
-                          form=form, deployable=stage in DEPLOYABLE)
-
-    def _with_image_input(self, src: Path, dst: Path, fold: bool) -> Path:
-        """``src`` with the uint8 NHWC image input (``export.onnx_export.attach_image_input``) at ``dst``.
-        ``fold``: replace a leading uint8 QuantizeLinear/DequantizeLinear pair (attach_image_input
-        itself leaves any other zero-point type alone)."""
-        if not dst.exists():
-            import onnx
-
-            from export.onnx_export import attach_image_input, save_onnx
-
-            t0 = time.perf_counter()
-            save_onnx(attach_image_input(onnx.load(str(src)), fold_first_q=fold), dst)
-            self.build_s[dst.name] = time.perf_counter() - t0
-        return dst
-
-
-# ---------------------------------------------------------------------------------------------- timing
-
-
-def _inputs(sess, frames_u8: np.ndarray):
-    """The graph's input name and tensor for letterboxed uint8 BGR frames (B, H, W, 3)."""
-    from export.onnx_export import to_graph_input
-
-    inp = sess.get_inputs()[0]
-    fmt = "uint8_nhwc" if inp.type == "tensor(uint8)" else "float32_nchw"
-    return inp.name, to_graph_input(frames_u8, fmt, "bgr")
-
-
-def time_interleaved(graphs: dict[str, Path], threads: int, frames_u8: np.ndarray, *, budget_s: float = 10.0,
-                     min_runs: int = 3, max_runs: int = 30, progress: bool = False, desc: str = "") -> dict[str, dict]:
-    """Time several graphs side by side (see the module doc). ``frames_u8``: (B, H, W, 3) uint8
-    letterboxed BGR frames, B = the graphs' batch. Returns ``{name: {"samples_ms": [...], **summary}}``."""
-    from tqdm import tqdm
-
-    if min_runs < 1 or max_runs < min_runs:
-        raise ValueError(f"need 1 <= min_runs <= max_runs, got {min_runs}, {max_runs}")
-    items = []
-    warm = 0.0
-    for name, p in graphs.items():
-        sess = session(p, threads)
-        iname, x = _inputs(sess, frames_u8)
-        t0 = time.perf_counter()
-        sess.run(None, {iname: x})
-        warm += time.perf_counter() - t0
-        items.append((name, sess, iname, x, []))
-    rounds = int(min(max_runs, max(min_runs, budget_s // max(warm, 1e-6))))
-    for _ in tqdm(range(rounds), desc=desc or f"{threads} thread(s), batch {len(frames_u8)}", disable=not progress, leave=False):
-        for name, sess, iname, x, ts in items:
-            t0 = time.perf_counter()
-            sess.run(None, {iname: x})
-            ts.append(1e3 * (time.perf_counter() - t0))
-    out = {}
-    for name, sess, _, _, ts in items:
-        out[name] = {"samples_ms": [round(t, 4) for t in ts], **summarize(ts)}
-    del items
-    return out
-
-
-def host_conversion_ms(frames_u8: np.ndarray, runs: int = 15) -> float:
-    """Median ms of the host route a float-input graph needs: uint8 BGR NHWC frames -> float32 NCHW RGB / 255."""
-    from export.onnx_export import to_graph_input
-
-    to_graph_input(frames_u8, "float32_nchw", "rgb")
-    ts = []
-    for _ in range(runs):
-        t0 = time.perf_counter()
-        to_graph_input(frames_u8, "float32_nchw", "rgb")
-        ts.append(1e3 * (time.perf_counter() - t0))
-    return summarize(ts)["p50"]
+        return BuiltGraph(stage, self.cfg, imgsz, batch, p, STAGES[stage][2], spec.input_format, spec.channels, params,
+                          gmacs, "relu" if key == "relu" else "silu", STAGE_LABELS[stage], form=STAGE_FORMS.get(stage),
+                          deployable=stage in DEPLOYABLE)
 
 
 # ---------------------------------------------------------------------------------------------- rows
