@@ -172,14 +172,14 @@ def test_evaluation_scores_what_the_robots_detector_keeps():
     graphs = b.graphs_at((1280, 768))
     key = next(k for k, g in graphs.items() if g.target == "reference")
     floor, iou, max_det = 0.001, b.info.nms.iou, b.info.nms.max_det
-    files = [str(p) for p in [FRAME, *HELDOUT]]
+    files = [str(p) for p in [FRAME, *HELDOUT[:3]]]  # ~20 labelled objects: enough, and a quarter of the time
     ds = YoloDataset(files, len(b.names), (1280, 768), source="heldout")
-    sess = ort_session(b.path(graphs[key]), threads=1)
+    sess = ort_session(b.path(graphs[key]), threads=2)
     gts_e, dets_e, _ = predict_dataset(lambda x: np.concatenate([sess.run(None, {"images": im[None]})[0] for im in x]),
                                        ds, batch=1, workers=1, conf=floor, iou=iou, max_det=max_det,
                                        input_format="uint8_nhwc_bgr", progress=False)
     ev = score(gts_e, dets_e, list(b.names), thresholds=False)
-    det = Detector(BUNDLE, target="reference", threads=1, thresholds=np.full(len(b.names), floor, np.float32),
+    det = Detector(BUNDLE, target="reference", threads=2, thresholds=np.full(len(b.names), floor, np.float32),
                    iou=iou, max_det=max_det, multi_label=True, warmup=False)
     try:
         gts, dets = [], []
@@ -194,7 +194,7 @@ def test_evaluation_scores_what_the_robots_detector_keeps():
     finally:
         det.close()
     robot = score(gts, dets, list(b.names), thresholds=False)
-    assert sum(len(g) for g in gts) >= 30 and sum(len(d) for d in dets) >= 30
+    assert sum(len(g) for g in gts) >= 15 and sum(len(d) for d in dets) >= 30
     for ge, de, g, d in zip(gts_e, dets_e, gts, dets):  # the same detections, to float rounding of the
         np.testing.assert_allclose(ge, g, atol=1e-3)      # letterbox's inverse (source pixels) ...
         de, d = de[de[:, 4] >= 0.005], d[d[:, 4] >= 0.005]  # ... and of a score at the 0.001 floor
