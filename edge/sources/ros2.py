@@ -52,7 +52,7 @@ from collections import deque
 from typing import Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from earlap.errors import UserError
 from edge.sources.base import CameraFrame, Pose, Scan, SourceLoader, SourceRunner, Stream, StreamInfo
@@ -105,12 +105,22 @@ class Ros2Camera(_Model):
     camera_info: str | None = Field("auto", description="CameraInfo topic; auto: camera_info beside the image topic "
                                                         "(image_transport's layout); null: none (no check)")
 
+    @model_validator(mode="before")
+    @classmethod
+    def _topic_alone(cls, v):
+        """``front: /front/image_raw`` is ``front: {topic: /front/image_raw}``."""
+        if isinstance(v, str):
+            return {"topic": v}
+        if v is not None and not isinstance(v, (dict, BaseModel)):
+            raise ValueError(f"give a topic or {{topic, type, camera_info}}, not {v!r}")
+        return v
+
 
 class Ros2Config(_Model):
     """``sources: [{kind: ros2, ...}]`` in daemon.yaml."""
 
     kind: Literal["ros2"] = "ros2"
-    cameras: dict[str, str | Ros2Camera] | None = Field(
+    cameras: dict[str, Ros2Camera] | None = Field(
         None, description="rig camera -> image topic (or {topic, type, camera_info}); null: every rig camera's topic")
     lidar: str | None = Field("auto", description="PointCloud2 topic; auto: the rig LiDAR's topic; null: none")
     odometry: str | None = Field("auto", description="Odometry topic; auto: the only one published at start; null: none")
@@ -541,7 +551,7 @@ class Ros2Source(SourceLoader):
         for name, c in cfg.cameras.items():
             if name not in rig.cameras:
                 raise UserError(f"{where}: camera {name!r} is not in the rig (it has {', '.join(rig.cameras)}); fix cameras")
-            out[name] = Ros2Camera(topic=c) if isinstance(c, str) else c
+            out[name] = c
         if not out:
             raise UserError(f"{where}: cameras is empty; give at least one {{camera: topic}}")
         return out
