@@ -32,7 +32,8 @@ from edge.artifacts import ARTIFACTS, NAMES
 from sim import kernels as G
 from sim import shapes as S
 from sim.render import Headlight, Renderer, RenderSettings, blur_from_motion
-from sim.world import World, dress, passage, place_object
+from sim.world import World
+from sim.worldgen import dress, passage, place_object
 
 SPLITS = ("train", "val", "test")
 
@@ -430,7 +431,7 @@ def synthesize(out_dir, counts: dict, cameras: dict, rig, seed: int = 0, workers
 def _warm_up() -> None:
     """Compile (or load from numba's cache) every kernel once in this process."""
     from calib.camera import PinholeCamera
-    from sim.world import make_world
+    from sim.worldgen import make_world
 
     cam = PinholeCamera(32, 24, 20.0, 20.0, 15.5, 11.5)
     w = make_world(0, "tunnel", length_m=30, n_artifacts=2, n_distractors=1)

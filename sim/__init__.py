@@ -14,7 +14,8 @@ torch-free (edge/ never imports torch). See docs/sim.md.
 from sim.lidar import lidar_rays, simulate_scan
 from sim.render import Headlight, Label, RenderOutput, Renderer, RenderSettings, blur_from_motion, render
 from sim.route import Route, make_route
-from sim.world import KINDS, World, WorldObject, make_world, place_object, simple_world
+from sim.world import KINDS, World, WorldObject, simple_world
+from sim.worldgen import make_world, place_object
 
 __all__ = [
     "make_world",

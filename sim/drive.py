@@ -82,7 +82,7 @@ class OutAndBack:
 
 def route_objects(cfg: SyntheticConfig):
     from sim.route import make_route
-    from sim.world import make_world
+    from sim.worldgen import make_world
 
     rc = cfg.route
     length = cfg.world.length_m or max(20.0, rc.start_m + rc.length_m + 8.0)

@@ -7,7 +7,8 @@ import pytest
 
 from sim import kernels as G
 from sim import shapes as S
-from sim.world import make_world, simple_world
+from sim.world import simple_world
+from sim.worldgen import make_world
 
 
 def _cast(world, o, d, objects=True):

@@ -9,7 +9,7 @@ from calib import load_rig
 from edge.artifacts import ARTIFACTS, NAMES
 from sim import Renderer, RenderSettings, make_route, make_world, simple_world
 from sim import shapes as S
-from sim.world import place_object
+from sim.worldgen import place_object
 
 RIG = load_rig("calib/rigs/d455x5.yaml")
 
