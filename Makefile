@@ -5,7 +5,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 # Re-install when the dependency list changes.
 STAMP  := $(VENV)/.installed-$(shell cat pyproject.toml sim/pyproject.toml | cksum | cut -d' ' -f1)
-EXTRAS ?= train,bench,dev,ros2
+EXTRAS ?= train,bench,dev,ros2,deploy
 DEMO_ARGS ?=
 
 .PHONY: demo test bench venv clean-venv help

@@ -7,6 +7,7 @@ COMMANDS = {
     "lint": ("export.lint", "check an ONNX graph against TensorRT's rules"),
     "verify": ("export.verify", "re-check a bundle's hashes and schema and run each graph"),
     "engine": ("export.engine", "build a TensorRT engine from a bundle (needs the tensorrt package)"),
+    "device-check": ("export.devicecheck", "on the Jetson: engine, comparison with onnxruntime, mAP50, timing and rate plan, one report"),
     "speed": ("export.speed", "side-by-side CPU latency of the export's graph variants (random weights)"),
 }
 
