@@ -297,37 +297,41 @@ def cloud_points(msg) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]
     return pts, inten, t
 
 
-_KIND_OF_MODEL = {"plumb_bob": "pinhole", "rational_polynomial": "pinhole", "equidistant": "fisheye",
-                  "fisheye": "fisheye", "": None}
-
-
 def camera_info_mismatch(info, model, tol_px: float, tol_dist: float) -> list[str]:
-    """What differs between a sensor_msgs/CameraInfo and a rig camera model (empty: they agree)."""
-    out = []
-    if (int(info.width), int(info.height)) != (model.width, model.height):
-        out.append(f"size {info.width}x{info.height} vs {model.width}x{model.height}")
+    """What differs between a sensor_msgs/CameraInfo and a rig camera model (empty: they agree).
+
+    The message is first read as a calibration with the checks of the file imports
+    (:func:`calib.camera_files.camera_info_model`: the coefficient count must match
+    ``distortion_model``, finite numbers, zero skew); one it fails is a mismatch with that reason.
+    An empty ``distortion_model`` with no coefficients is an undistorted camera."""
+    from calib.camera_files import camera_info_model
+
     K = np.asarray(info.k, dtype=np.float64).reshape(-1)
     if K.size != 9 or not np.any(K):
-        out.append("K is all zeros (an uncalibrated driver)")
-    else:
-        for name, got, want in (("fx", K[0], model.fx), ("fy", K[4], model.fy), ("cx", K[2], model.cx), ("cy", K[5], model.cy)):
-            if not abs(got - want) <= tol_px:
-                out.append(f"{name} {got:.3f} vs {want:.3f}")
+        return ["K is all zeros (an uncalibrated driver)"]
     dm = str(info.distortion_model).lower()
     d = np.asarray(info.d, dtype=np.float64).reshape(-1)
-    kind = _KIND_OF_MODEL.get(dm, "?")
-    if kind is None and not np.any(d):
-        kind = model.kind  # no distortion model and no coefficients: an undistorted camera
-    if kind != model.kind:
+    if dm == "" and not np.any(d):
+        dm, d = ("equidistant", np.zeros(4)) if model.kind == "fisheye" else ("plumb_bob", np.zeros(5))
+    elif dm == "fisheye":
+        dm = "equidistant"
+    names = {"camera_matrix": "k", "distortion_coefficients": "d", "distortion_model": "distortion_model"}
+    try:
+        got = camera_info_model(int(info.width), int(info.height), dm, d, K, "CameraInfo",
+                                key=lambda n: names.get(n, n))
+    except UserError as exc:
+        return [str(exc).removeprefix("CameraInfo: ")]
+    out = []
+    if (got.width, got.height) != (model.width, model.height):
+        out.append(f"size {got.width}x{got.height} vs {model.width}x{model.height}")
+    for name in ("fx", "fy", "cx", "cy"):
+        a, b = getattr(got, name), getattr(model, name)
+        if not abs(a - b) <= tol_px:
+            out.append(f"{name} {a:.3f} vs {b:.3f}")
+    if got.kind != model.kind:
         out.append(f"distortion model {info.distortion_model!r} vs the rig's {model.kind}")
-    else:
-        n = model.dist.size
-        have = np.zeros(max(n, d.size))
-        have[: d.size] = d
-        diff = np.abs(have[:n] - model.dist)
-        extra = have[n:]
-        if np.any(diff > tol_dist) or np.any(np.abs(extra) > tol_dist):
-            out.append(f"distortion {np.round(d, 5).tolist()} vs {np.round(model.dist, 5).tolist()}")
+    elif np.any(np.abs(got.dist - model.dist) > tol_dist):
+        out.append(f"distortion {np.round(got.dist, 5).tolist()} vs {np.round(model.dist, 5).tolist()}")
     return out
 
 

@@ -304,6 +304,14 @@ def test_camera_info_comparison(world):
     assert any(d.startswith("size 640x200") for d in diff) and any(d.startswith("distortion") for d in diff)
     ci.width, ci.distortion_model, ci.d = m.width, "equidistant", [0.0] * 4
     assert any("distortion model" in d for d in camera_info_mismatch(ci, m, 1.0, 1e-3))
+    # the checks of the file imports (calib.camera_files.camera_info_model): count vs model, numbers
+    ci.distortion_model, ci.d = "plumb_bob", [float(v) for v in m.dist[:4]]
+    assert camera_info_mismatch(ci, m, 1.0, 1e-3) == ["d: plumb_bob has 5 coefficients, got 4; give all 5 (zeros "
+                                                      "for an undistorted camera) or fix distortion_model"]
+    ci.d = [float("nan")] * 5
+    assert "not finite" in camera_info_mismatch(ci, m, 1.0, 1e-3)[0]
+    ci.distortion_model, ci.d = "", []  # a driver's undistorted camera
+    assert camera_info_mismatch(ci, m, 1.0, 10.0) == []
     ci.k = [0.0] * 9
     assert any("all zeros" in d for d in camera_info_mismatch(ci, m, 1.0, 1e-3))
 
