@@ -311,9 +311,46 @@ def compare(bundle, entry, x: np.ndarray, backend: str, engine: Path | None, tol
             s["passed"] = s["passed"] and bool(r)
     for s in stats.values():
         s["mean_absdiff"] = float(np.mean(s["mean_absdiff"])) if s["mean_absdiff"] else 0.0
+    kept = detection_agreement(bundle, entry, [it[entry.output_name] for it in results[pair[0]]],
+                               [it[entry.output_name] for it in results[pair[1]]], n_frames=len(x))
     return {"tool": f"polygraphy {polygraphy.__version__} (Comparator, SimpleCompareFunc)",
             "runners": list(pair), "iterations": len(per_iter), "tolerance": tol,
-            "outputs": stats, "passed": bool(accuracy)}
+            "outputs": stats, "detections": kept, "passed": bool(accuracy)}
+
+
+def _iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    lt = np.maximum(a[:, None, :2], b[None, :, :2])
+    rb = np.minimum(a[:, None, 2:], b[None, :, 2:])
+    inter = np.prod(np.clip(rb - lt, 0, None), axis=2)
+    area = lambda z: np.prod(z[:, 2:] - z[:, :2], axis=1)  # noqa: E731
+    return inter / np.maximum(area(a)[:, None] + area(b)[None, :] - inter, 1e-9)
+
+
+def detection_agreement(bundle, entry, ref_outputs, dev_outputs, n_frames: int, iou_match: float = 0.5) -> dict:
+    """What the robot would keep from each side (the bundle's per-class thresholds and NMS,
+    ``edge.postprocess``): detections per side and how many pair up (same class, IoU >= 0.5).
+    Informational: the pass/fail is Polygraphy's comparison."""
+    from edge.postprocess import postprocess
+
+    info = bundle.info
+    thr = np.array([entry.thresholds.get(n, t) for n, t in zip(bundle.names, bundle.threshold_array())], np.float32)
+    n_ref = n_dev = matched = 0
+    frame = 0
+    for o_ref, o_dev in zip(ref_outputs, dev_outputs):
+        for a, b in zip(o_ref, o_dev):
+            if frame >= n_frames:  # a padded slot of the last batch
+                break
+            frame += 1
+            ba, _, ca = postprocess(a, thr, None, iou=info.nms.iou, max_det=info.nms.max_det)
+            bb, _, cb = postprocess(b, thr, None, iou=info.nms.iou, max_det=info.nms.max_det)
+            n_ref, n_dev = n_ref + len(ca), n_dev + len(cb)
+            for c in np.intersect1d(ca, cb):
+                m = _iou(np.asarray(ba)[ca == c], np.asarray(bb)[cb == c])
+                while m.size and m.max() >= iou_match:  # greedy one-to-one
+                    i, j = np.unravel_index(np.argmax(m), m.shape)
+                    matched += 1
+                    m[i, :], m[:, j] = -1.0, -1.0
+    return {"reference": int(n_ref), "device": int(n_dev), "matched": int(matched), "iou": iou_match, "frames": frame}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -515,6 +552,10 @@ def report_markdown(r: dict) -> str:
               "| output | max abs diff | max rel diff | mean abs diff | passed |", "|---|---|---|---|---|"]
     for name, s in c["outputs"].items():
         lines.append(f"| {name} | {_md_value(s['max_absdiff'])} | {_md_value(s['max_reldiff'])} | {_md_value(s['mean_absdiff'])} | {s['passed']} |")
+    k = c.get("detections")
+    if k:
+        lines += ["", f"Detections kept (bundle thresholds and NMS) on those frames: onnxruntime {k['reference']}, "
+                      f"device {k['device']}, {k['matched']} paired (same class, IoU >= {k['iou']})."]
     a = r["accuracy"]
     lines += ["", "## Accuracy", ""]
     if a is None:

@@ -73,6 +73,8 @@ def test_dry_run_writes_one_report_and_onnxruntime_matches_itself_exactly(dry_ru
     assert c["frames"]["frames"] == 2 and c["frames"]["from"] == "--calib"
     assert c["tolerance"]["atol"] == 0.0 and c["tolerance"]["rtol"] == 0.0
     assert c["outputs"]["output"]["max_absdiff"] == 0.0 and c["outputs"]["output"]["passed"]
+    k = c["detections"]
+    assert k["frames"] == 2 and k["reference"] == k["device"] == k["matched"] > 0  # identical outputs: every box pairs
     a = r["accuracy"]
     assert a["images"] == 1 and 0.0 <= a["map50"] <= 1.0 and a["split"] == "val"
     assert a["bundle_map50"] == pytest.approx(0.5208563594868794)
@@ -83,7 +85,7 @@ def test_dry_run_writes_one_report_and_onnxruntime_matches_itself_exactly(dry_ru
     assert p["cameras"] == 1 and p["analysis"]["cameras"] == 1 and p["lines"]
     md = (out / "report.md").read_text()
     for text in ("# Device check", "Comparison against onnxruntime", "| output | 0 | 0 | 0 | True |", "val mAP50",
-                 "| 5 | skipped |", "Rate plan (edge plan)", "batch 5 not timed"):
+                 "| 5 | skipped |", "Rate plan (edge plan)", "paired (same class", "batch 5 not timed"):
         assert text in md
 
 
