@@ -16,7 +16,8 @@ default ``BUNDLE/device-check/<UTC time>/``):
    engine, is a one-line error naming the file (exit 2).
 2. **comparison**: the device graph against onnxruntime (CPU) on the bundle's calibration frames
    (``provenance.calibration.source`` of ``bundle.json``, or ``--calib``), with Polygraphy's
-   comparator (its TensorRT runner on the device side, its onnxruntime runner on the other).
+   comparator (its TensorRT runner on the device side, its onnxruntime runner on the other), and
+   the detections each side keeps (the bundle's thresholds and NMS) paired up.
 3. **accuracy** (``--data``): val mAP50 of the device graph through ``edge.detector`` (the robot's
    backend and post-processing), scored by ``models.evaluate.predict_dataset`` + ``score``.
 4. **timing**: median and p99 of the graph run at batch 1, and batch 5 when the bundle has a
