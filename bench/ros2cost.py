@@ -5,7 +5,7 @@ the simulator's persistent cache):
 
 1. Per frame, in this process, no DDS (CPU time, ``time.process_time``, median of ``--repeats``):
    deserializing a serialized ``sensor_msgs/Image`` (bgr8) and making the CameraFrame the ``ros2``
-   source delivers (``edge.sources.ros2.frame_from_image``); the same for a ``CompressedImage``
+   source delivers (``edge.sources.ros2msg.frame_from_image``); the same for a ``CompressedImage``
    (JPEG, decoded with ``cv2.imdecode``); against the paths without ROS: ``cv2.imdecode`` of the
    same JPEG bytes, and the ``opencv`` source (``edge.sources.OpenCVSource``) reading the frame
    from an MJPG video file.
@@ -127,7 +127,7 @@ def per_frame_costs(bgr: np.ndarray, jpeg_quality: int, repeats: int) -> dict:
     from sensor_msgs.msg import CompressedImage, Image
 
     from edge.sources import OpenCVConfig, OpenCVSource
-    from edge.sources.ros2 import frame_from_image, stamp_to_msg
+    from edge.sources.ros2msg import frame_from_image, stamp_to_msg
 
     h, w = bgr.shape[:2]
     img = Image()
@@ -181,7 +181,7 @@ def publish_main(spec_path: str) -> int:
     from rclpy.signals import SignalHandlerOptions
     from sensor_msgs.msg import CompressedImage, Image
 
-    from edge.sources.ros2 import qos_profile, stamp_to_msg
+    from edge.sources.ros2msg import qos_profile, stamp_to_msg
 
     spec = json.loads(Path(spec_path).read_text())
     bgr = np.load(spec["frame"])
@@ -366,7 +366,7 @@ def main(argv=None) -> int:
     import cv2
 
     from bench.machine import describe, machine_info
-    from edge.sources.ros2 import import_rclpy
+    from edge.sources.ros2msg import import_rclpy
 
     import_rclpy("bench.ros2cost")
     cv2.setNumThreads(1)

@@ -67,7 +67,7 @@ class Ros2OutputsConfig(BaseModel):
 
 
 def _stamp(msg_stamp, t: float) -> None:
-    from edge.sources.ros2 import stamp_to_msg
+    from edge.sources.ros2msg import stamp_to_msg
 
     if math.isfinite(t) and t > 0:
         stamp_to_msg(t, msg_stamp)
@@ -165,7 +165,7 @@ class Ros2Outputs:
     ``count(kind, n, detail)``, ``cfg.filters.comms.robot_id``)."""
 
     def __init__(self, cfg: Ros2OutputsConfig, daemon, where: str = "ros2_outputs"):
-        from edge.sources.ros2 import RosNode, import_rclpy, qos_profile
+        from edge.sources.ros2msg import RosNode, import_rclpy, qos_profile
 
         import_rclpy(where)
         from std_msgs.msg import String

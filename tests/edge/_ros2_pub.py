@@ -40,7 +40,7 @@ def main(spec_path: str) -> int:
 
     from calib import load_rig
     from edge.poses import quat_from_matrix
-    from edge.sources.ros2 import qos_profile, stamp_to_msg
+    from edge.sources.ros2msg import qos_profile, stamp_to_msg
     from edge.sources.synthetic import SyntheticConfig
     from sim.source import SyntheticSource
 

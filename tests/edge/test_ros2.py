@@ -16,9 +16,7 @@ test process uses its own ROS domain (from its pid) and localhost-only discovery
 from __future__ import annotations
 
 import json
-import math
 import os
-import re
 import subprocess
 import sys
 import threading
@@ -28,23 +26,14 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-import yaml
 
 from calib import load_rig
 from earlap.errors import UserError
 from edge.config import load_config
 from edge.daemon import Daemon
 from edge.sources.bag import BadMessage
-from edge.sources.ros2 import (
-    RosNode,
-    Ros2Config,
-    Ros2Source,
-    camera_info_mismatch,
-    cloud_points,
-    frame_from_image,
-    stamp_of,
-    stamp_to_msg,
-)
+from edge.sources.ros2 import Ros2Config, Ros2Source
+from edge.sources.ros2msg import RosNode, camera_info_mismatch, cloud_points, frame_from_image, stamp_of, stamp_to_msg
 from edge.sources.synthetic import SyntheticConfig
 from edge.types import FrameError
 from sim.source import SyntheticSource
