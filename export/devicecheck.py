@@ -499,7 +499,10 @@ def device_check(opts: DeviceCheckOptions) -> dict:
             timing["batch5"] = None
             notes.append(f"batch 5 not timed: the bundle has no batch-5 graph like {opts.graph!r}")
         else:
-            eng5 = default_engine_path(bundle, info.graphs[key5]) if backend == "tensorrt" else None
+            eng5 = None
+            if backend == "tensorrt":  # its own engine, built like the batch-1 one (build_engine.sh KEY)
+                eng5 = default_engine_path(bundle, info.graphs[key5])
+                timing["batch5_engine"] = check_engine_file(eng5, bundle, info.graphs[key5], trt)
             det5 = open_detector(bundle, key5, backend, eng5, opts.threads)
             try:
                 timing["batch5"] = _timing(det5, x, opts.runs, opts.warmup)
