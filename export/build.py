@@ -74,9 +74,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     t.add_argument("--val-images", type=int, metavar="N", help="evaluate on the first N val images only")
     t.add_argument("--max-drop", type=float, metavar="POINTS", help="fail if a deliverable stage's mAP50 is more than POINTS (x100) below the original's")
     q = p.add_argument_group("INT8")
-    q.add_argument("--int8", action="store_true", help="also write INT8 graphs (MinMax calibration)")
+    q.add_argument("--int8", action="store_true", help="also write INT8 graphs (MinMax calibration unless --calibrate)")
     q.add_argument("--calib", metavar="DIR|DATA.yaml", help="calibration images: a folder, or a dataset (its train split)")
     q.add_argument("--calib-images", type=int, default=64, metavar="N", help="calibration images used, spread over the list (default 64)")
+    q.add_argument("--calibrate", default="minmax", metavar="METHOD",
+                   help="calibrator of both INT8 targets and the TensorRT cache: minmax (the paper's), entropy, "
+                        "percentile[:P] (P in (0, 100], default 99.999) or distribution (default minmax)")
     q.add_argument("--targets", default="cpu,tensorrt", metavar="LIST", help="INT8 targets: cpu, tensorrt or both (default cpu,tensorrt)")
     q.add_argument("--int8-first-conv", choices=["auto", "int8", "fp32"], default="auto",
                    help="precision of the first convolution; auto: measured with --data (else int8) (default auto)")
@@ -236,10 +239,12 @@ def _graphs(model, opts: BuildOptions, calib_images, imgsz, tmp: Path, work: Pat
         frames, bad = load_letterboxed(calib_images, size)
         if main:
             made_by["calibration"] = {"source": str(opts.calib), "images": int(len(frames)), "skipped": len(bad),
-                                      "method": "MinMax", "letterbox": "edge.letterbox (pad 114, linear)"}
-        cache = work / f"ranges{bw.rung_suffix(size, imgsz)}.json"
-        log.info("calibrating on %d images at %dx%d (MinMax)", len(frames), size[0], size[1])
-        pipeline.calibrate(core_path, frames, cache, channels=opts.channels, act=model.act)
+                                      "method": qz.calibrator_label(opts.calibrate),
+                                      "letterbox": "edge.letterbox (pad 114, linear)"}
+        method_tag = "" if opts.calibrate == "minmax" else "-" + opts.calibrate.replace(":", "-")
+        cache = work / f"ranges{bw.rung_suffix(size, imgsz)}{method_tag}.json"
+        log.info("calibrating on %d images at %dx%d (%s)", len(frames), size[0], size[1], qz.calibrator_label(opts.calibrate))
+        pipeline.calibrate(core_path, frames, cache, channels=opts.channels, act=model.act, method=opts.calibrate)
 
         def make(target, prec, form="u8s8", core_path=core_path, cache=cache):
             spec = dataclasses.replace(base_spec, target=target, cpu_form=form, precision=prec)
@@ -261,7 +266,7 @@ def _graphs(model, opts: BuildOptions, calib_images, imgsz, tmp: Path, work: Pat
             jobs.append(("tensorrt", None))
         for target, form in jobs:
             q = (made.get(target) if form in (None, "u8s8") else None) or make(target, precision, form or "u8s8")
-            desc = qz.describe(target, precision, len(frames), base_spec.per_channel, form or "u8s8")
+            desc = qz.describe(target, precision, len(frames), base_spec.per_channel, form or "u8s8", opts.calibrate)
             set_metadata(q, {**md, "quantization": json.dumps(desc)})
             gkey, gname = bw.graph_key(target, form, size, imgsz)
             path = tmp / gname
@@ -424,7 +429,7 @@ def _settings(opts, prune_info, n_swapped, calib_info, int8_choice=None) -> dict
         s["fine-tune"] = (f"{opts.epochs} epochs per recovery stage, batch {opts.batch}" + (f", crops {opts.crop[0]}x{opts.crop[1]}" if opts.crop else "")
                           + (f", distilled from the original (weight {opts.distill_weight:g})" if opts.distill else ", no distillation"))
     if calib_info:
-        s["calibration"] = f"MinMax over {calib_info['images']} letterboxed images from {calib_info['source']}"
+        s["calibration"] = f"{calib_info['method']} over {calib_info['images']} letterboxed images from {calib_info['source']}"
         s["INT8 targets"] = ", ".join(targets)
         s["INT8 cpu forms"] = ",".join(opts.cpu_forms)
         if int8_choice:

@@ -51,6 +51,7 @@ class BuildOptions(BaseModel):
     int8: bool = False
     calib: str | None = None
     calib_images: int = 64
+    calibrate: str = "minmax"
     targets: list[str] = ["cpu", "tensorrt"]
     int8_first_conv: Literal["auto", "int8", "fp32"] = "auto"
     int8_detect: Literal["auto", "int8", "int8-float-out", "fp32"] = "auto"
@@ -80,6 +81,16 @@ class BuildOptions(BaseModel):
             out.append(tuple(item))
         return out
 
+    @field_validator("calibrate", mode="before")
+    @classmethod
+    def _calibrate(cls, v):
+        from export.quantize import parse_calibrator
+
+        try:
+            return parse_calibrator(v)
+        except ValueError as exc:
+            raise OptionError("{calibrate} {text!r}: {why}", "calibrate", text=v, why=exc) from None
+
     @field_validator("targets", "cpu_forms", mode="before")
     @classmethod
     def _lists(cls, v):
@@ -108,6 +119,8 @@ class BuildOptions(BaseModel):
             raise OptionError("{int8} needs calibration images: give {calib} DIR or {calib} DATA.yaml", "int8", "calib")
         if self.calib and not self.int8:
             raise OptionError("{calib} is only used with {int8}; add {int8} or drop {calib}", "calib", "int8")
+        if self.calibrate != "minmax" and not self.int8:
+            raise OptionError("{calibrate} is only used with {int8}; add {int8} or drop {calibrate}", "calibrate", "int8")
         bad = [t for t in self.targets if t not in ("cpu", "tensorrt")]
         if bad or not self.targets:
             raise OptionError("{targets} {v!r}: give cpu, tensorrt or cpu,tensorrt", "targets", v=",".join(self.targets))

@@ -197,12 +197,15 @@ def op_types(act: str) -> list[str]:
     return qz.OP_TYPES if act == "relu" else qz.OP_TYPES_SILU
 
 
-def calibrate(core, frames, path, *, channels: str = "rgb", act: str = "relu", timings: dict | None = None) -> Path:
-    """Stage *calibrate*: MinMax ranges of the FP32 core graph at ``core`` over ``frames``
-    (letterboxed uint8 BGR, (K, H, W, 3)), written to ``path`` (onnxruntime's range cache) only
-    when it is absent, atomically. ``core`` and ``frames`` may be functions that return them
-    (called only when the ranges are made). Graphs that differ only in their batch share ranges
-    (the tensor names are the same)."""
+def calibrate(core, frames, path, *, channels: str = "rgb", act: str = "relu", timings: dict | None = None,
+              method: str = "minmax") -> Path:
+    """Stage *calibrate*: the ranges of the FP32 core graph at ``core`` over ``frames``
+    (letterboxed uint8 BGR, (K, H, W, 3)) by the calibrator ``method`` (MinMax by default, or one
+    of ``export.quantize.CALIBRATORS``: ``export.quantize.calibration_cache``), written to ``path``
+    (onnxruntime's range cache, which records the method) only when it is absent, atomically.
+    ``core`` and ``frames`` may be functions that return them (called only when the ranges are
+    made). Graphs that differ only in their batch share ranges (the tensor names are the same);
+    ranges of different methods need different paths."""
     from export.calibration import CalibrationReader
 
     path = Path(path)
@@ -211,7 +214,7 @@ def calibrate(core, frames, path, *, channels: str = "rgb", act: str = "relu", t
             core_path = _value(core)
             reader = CalibrationReader(_value(frames), input_format="float32_nchw", channels=channels)
             tmp = path.with_name(path.name + ".tmp")
-            qz.calibration_cache(core_path, reader, tmp, op_types(act))
+            qz.calibration_cache(core_path, reader, tmp, op_types(act), method=method)
             os.replace(tmp, path)
     return path
 

@@ -1,7 +1,8 @@
-"""INT8 post-training quantization with onnxruntime (MinMax calibration), for two targets.
+"""INT8 post-training quantization with onnxruntime (MinMax calibration by default), for two targets.
 
 Both graphs come from the same FP32 "core" graph (float NCHW input) and the same calibration
-ranges (collected once, MinMax over every calibration image, kept in a JSON cache):
+ranges (collected once over every calibration image, kept in a JSON cache; MinMax, the paper's, or
+one of onnxruntime's histogram calibrators: :data:`CALIBRATORS`, :func:`calibration_cache`):
 
 ``tensorrt`` -- what TensorRT's explicit-quantization path accepts, TensorRT 8.5 included:
     QDQ; int8 activations *and* weights, symmetric (every zero point 0); weights per output
@@ -29,6 +30,8 @@ first convolution and the Detect output convolutions can be kept in higher preci
 
 from __future__ import annotations
 
+import contextlib
+import io
 import logging
 import os
 import tempfile
@@ -110,11 +113,12 @@ CPU_FORMS = {
 FORM_TEXT = {"u8s8": "U8S8", "u8s8_rr": "U8S8 7-bit weights (reduce_range)", "u8u8": "U8U8", "s8s8": "S8S8"}
 
 
-def describe(target: str, precision: Precision, n_calib: int, per_channel_cpu: bool = True, form: str = "u8s8") -> dict:
-    """The ``quantization`` record of a bundle graph entry."""
+def describe(target: str, precision: Precision, n_calib: int, per_channel_cpu: bool = True, form: str = "u8s8",
+             calibrator: str = "minmax") -> dict:
+    """The ``quantization`` record of a bundle graph entry (``calibration``: :func:`calibrator_label`)."""
     if target == "tensorrt":
         d = {
-            "format": "QDQ", "calibration": "MinMax", "activations": "int8 symmetric per-tensor",
+            "format": "QDQ", "calibration": calibrator_label(calibrator), "activations": "int8 symmetric per-tensor",
             "weights": "int8 symmetric per-channel (axis 0), float initializer + Q/DQ pair",
             "bias": "float", "dedicated_qdq_pairs": True, "tensorrt": ">= 8.5 explicit quantization",
         }
@@ -122,7 +126,7 @@ def describe(target: str, precision: Precision, n_calib: int, per_channel_cpu: b
         act, wt, sym = CPU_FORMS[form]
         bits = "7-bit " if form == "u8s8_rr" else ""
         d = {
-            "format": "QDQ", "calibration": "MinMax",
+            "format": "QDQ", "calibration": calibrator_label(calibrator),
             "activations": ("uint8" if act == "QUInt8" else "int8") + " asymmetric per-tensor",
             "weights": f"{bits}{'uint8' if wt == 'QUInt8' else 'int8'} {'symmetric' if sym else 'asymmetric'} "
                        + ("per-channel (axis 0)" if per_channel_cpu else "per-tensor"),
@@ -268,25 +272,129 @@ def _drop_dead(proto) -> None:
     _drop_unused_initializers(g)
 
 
-def calibration_cache(core_path, reader, cache_path, op_types) -> None:
-    """Run MinMax calibration once and write onnxruntime's JSON range cache."""
-    from onnxruntime.quantization import CalibrationMethod
-    from onnxruntime.quantization.calibrate import create_calibrator, save_tensors_data
+#: the calibrators of ``--calibrate`` (onnxruntime.quantization.CalibrationMethod), MinMax the default
+CALIBRATORS = ("minmax", "entropy", "percentile", "distribution")
+DEFAULT_CALIBRATOR = "minmax"
+#: onnxruntime's default percentile (create_calibrator's ``percentile`` extra option)
+DEFAULT_PERCENTILE = 99.999
+#: images per histogram pass: onnxruntime's histogram calibrators keep every calibrated tensor of
+#: every image they are given in memory before binning it; fed in chunks, memory is bounded by one chunk
+HISTOGRAM_CHUNK = 8
+#: histogram bins of the entropy calibrator (TensorRT bins 2048; onnxruntime's threshold search is pure Python,
+#: ~0.4 s per tensor at 512). Its default, 128, equals its 128 quantized bins: one candidate threshold, MinMax
+ENTROPY_BINS = 512
 
+
+def parse_calibrator(text: str) -> str:
+    """The canonical spelling of a calibrator (``minmax``, ``entropy``, ``percentile:P``,
+    ``distribution``; ``percentile`` alone is ``percentile:99.999``). ValueError if it is none."""
+    name, _, arg = str(text).strip().lower().partition(":")
+    if name not in CALIBRATORS:
+        raise ValueError(f"unknown method {name!r}; give one of minmax, entropy, percentile[:P], distribution")
+    if name != "percentile":
+        if arg:
+            raise ValueError(f"{name} takes no parameter (only percentile:P does)")
+        return name
+    try:
+        p = float(arg) if arg else DEFAULT_PERCENTILE
+    except ValueError:
+        raise ValueError(f"percentile {arg!r} is not a number") from None
+    if not 0.0 < p <= 100.0:
+        raise ValueError(f"percentile {p:g} must be in (0, 100]")
+    return f"percentile:{p:g}"
+
+
+def calibrator_label(method: str) -> str:
+    """How a calibrator is written in bundle.json and report.md: MinMax, Entropy, Percentile 99.999, Distribution."""
+    name, _, arg = parse_calibrator(method).partition(":")
+    return {"minmax": "MinMax", "entropy": "Entropy", "distribution": "Distribution"}.get(name) or f"Percentile {arg}"
+
+
+def _ort_method(method: str):
+    from onnxruntime.quantization import CalibrationMethod
+
+    name = parse_calibrator(method).partition(":")[0]
+    return {"minmax": CalibrationMethod.MinMax, "entropy": CalibrationMethod.Entropy,
+            "percentile": CalibrationMethod.Percentile, "distribution": CalibrationMethod.Distribution}[name]
+
+
+class _Chunk:
+    """At most ``n`` items of ``reader``, then None (one ``collect_data`` pass)."""
+
+    def __init__(self, reader, n: int):
+        self.reader, self.left = reader, n
+
+    def get_next(self):
+        if self.left <= 0:
+            return None
+        self.left -= 1
+        return self.reader.get_next()
+
+
+def calibration_cache(core_path, reader, cache_path, op_types, method: str = DEFAULT_CALIBRATOR) -> None:
+    """Run calibration once and write onnxruntime's JSON range cache (its ``calibration_method``
+    is the calibrator's; every entry is a (lowest, highest) range).
+
+    ``minmax`` (the default, the paper's): min and max over every image. The histogram methods
+    (``entropy``, ``percentile:P``, ``distribution``) bin every calibrated tensor of every image
+    (``HISTOGRAM_CHUNK`` images at a time) and choose a range from the histogram: entropy the
+    KL-divergence optimal threshold (over ``ENTROPY_BINS`` bins), percentile the range that holds P % of the values (symmetric,
+    onnxruntime's default), distribution the histogram's span (onnxruntime's Distribution
+    calibrator is for FLOAT8, which takes its scale from the standard deviation; for INT8 only its
+    range is used, so it is MinMax at the cost of a histogram). Each range is then clipped to the
+    values seen (a range wider than the data only wastes int8 steps: the symmetric thresholds of
+    entropy and percentile would give a ReLU output half its steps below zero).
+    """
+    from onnxruntime.quantization import CalibrationMethod
+    from onnxruntime.quantization.calibrate import TensorData, TensorsData, create_calibrator, save_tensors_data
+
+    method = parse_calibrator(method)
+    if method == "minmax":
+        with tempfile.TemporaryDirectory(prefix="calib-") as td:
+            cal = create_calibrator(
+                Path(core_path), op_types, augmented_model_path=os.path.join(td, "augmented.onnx"),
+                calibrate_method=CalibrationMethod.MinMax,
+                # No CalibMaxIntermediateOutputs: in onnxruntime 1.32 it discards every full chunk
+                # without merging its ranges. Not needed either: the augmented graph returns only a
+                # ReduceMin/ReduceMax pair per tensor, a few KB per image.
+            )
+            reader.rewind()
+            with quiet_ort():
+                cal.collect_data(reader)
+                ranges = cal.compute_data()
+            del cal
+        save_tensors_data(ranges, cache_path)
+        return
+    name, _, arg = method.partition(":")
+    extra = {"percentile": float(arg)} if name == "percentile" else {}
+    if name == "entropy":  # onnxruntime's default 128 bins for 128 quantized bins leave one threshold: MinMax's
+        extra = {"num_bins": ENTROPY_BINS}
+    n = len(reader)
     with tempfile.TemporaryDirectory(prefix="calib-") as td:
-        cal = create_calibrator(
-            Path(core_path), op_types, augmented_model_path=os.path.join(td, "augmented.onnx"),
-            calibrate_method=CalibrationMethod.MinMax,
-            # No CalibMaxIntermediateOutputs: in onnxruntime 1.32 it discards every full chunk
-            # without merging its ranges. Not needed either: the augmented graph returns only a
-            # ReduceMin/ReduceMax pair per tensor, a few KB per image.
-        )
+        cal = create_calibrator(Path(core_path), op_types, augmented_model_path=os.path.join(td, "augmented.onnx"),
+                                calibrate_method=_ort_method(method), extra_options=extra)
         reader.rewind()
-        with quiet_ort():
-            cal.collect_data(reader)
-            ranges = cal.compute_data()
+        with quiet_ort(), contextlib.redirect_stdout(io.StringIO()):  # the collector prints its progress
+            for _ in range(0, n, HISTOGRAM_CHUNK):
+                cal.collect_data(_Chunk(reader, HISTOGRAM_CHUNK))
+            result = cal.compute_data()
+        seen = {k: (h[2], h[3]) for k, h in cal.collector.histogram_dict.items()}
         del cal
-    save_tensors_data(ranges, cache_path)
+    data = {}
+    for k, td_ in result.data.items():
+        lo, hi = np.asarray(td_.range_value[0]), np.asarray(td_.range_value[1])
+        vmin, vmax = seen[k]
+        lo = np.asarray(np.maximum(lo, vmin), dtype=np.float32)
+        hi = np.asarray(np.minimum(hi, vmax), dtype=np.float32)
+        data[k] = TensorData(lowest=lo, highest=hi)
+    save_tensors_data(TensorsData(_ort_method(method), data), cache_path)
+
+
+def cache_method(cache_path):
+    """The onnxruntime CalibrationMethod a range cache was made with."""
+    from onnxruntime.quantization.calibrate import load_tensors_data
+
+    return load_tensors_data(cache_path).calibration_method
 
 
 def trt_cache_ranges(ranges: dict, core_proto, precision: Precision) -> dict:
@@ -313,7 +421,7 @@ def quantize_core(core_path, out_path, target: str, cache_path, precision: Preci
                   op_types=None, per_channel_cpu: bool = True, form: str = "u8s8"):
     """Quantize the FP32 core graph for ``target`` with the cached ranges; returns the ModelProto."""
     import onnx
-    from onnxruntime.quantization import CalibrationMethod, quantize_static
+    from onnxruntime.quantization import quantize_static
 
     precision = precision or Precision()
     proto = onnx.load(str(core_path))
@@ -328,7 +436,7 @@ def quantize_core(core_path, out_path, target: str, cache_path, precision: Preci
         tmp = os.path.join(td, "q.onnx")
         with quiet_ort():
             quantize_static(
-                str(core_path), tmp, calibration_data_reader=None, calibrate_method=CalibrationMethod.MinMax,
+                str(core_path), tmp, calibration_data_reader=None, calibrate_method=cache_method(cache_path),
                 op_types_to_quantize=list(op_types or OP_TYPES), nodes_to_exclude=exclude,
                 calibration_cache_path=str(cache_path), **kw,
             )

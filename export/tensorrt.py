@@ -7,7 +7,8 @@ Two ways to an INT8 engine on the Jetson:
   stayed float). Nothing else is needed.
 * **implicit quantization** of the FP32 graph with a calibration cache: ``trtexec
   --onnx=fp32.onnx --int8 --fp16 --calib=tensorrt/fp32.calib``. The cache is written here from
-  onnxruntime's MinMax calibration ranges in TensorRT's own text format (a header line, then
+  the build's calibration ranges (MinMax, or the ``--calibrate`` method's: the same ranges the
+  INT8 graphs are quantized with) in TensorRT's own text format (a header line, then
   ``tensor: <float32 scale as big-endian hex>`` with scale = max|range| / 127). onnxruntime's
   own table for its TensorRT execution provider (``write_calibration_table``: ``calibration.json``,
   ``calibration.flatbuffers``, ``calibration.cache``) is written beside it in ``tensorrt/ort/``.
@@ -68,7 +69,7 @@ def write_trt_cache(ranges: dict[str, tuple[float, float]], path: str | os.PathL
 
 
 def write_ort_tables(cache_json: str | os.PathLike, out_dir: str | os.PathLike) -> list[str]:
-    """onnxruntime's ``write_calibration_table`` from the MinMax range cache, into ``out_dir``."""
+    """onnxruntime's ``write_calibration_table`` from the range cache (any calibrator's), into ``out_dir``."""
     from onnxruntime.quantization.calibrate import load_tensors_data
     from onnxruntime.quantization.quant_utils import write_calibration_table
 
