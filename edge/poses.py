@@ -28,13 +28,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from calib.rig import make_transform, matrix_to_quat_xyzw, quat_xyzw_to_matrix
+
 __all__ = [
     "PoseHistory",
     "PoseHistoryConfig",
-    "quat_from_matrix",
     "matrix_from_quat",
     "slerp",
-    "make_transform",
     "relative_motion",
 ]
 
@@ -43,36 +43,14 @@ __all__ = [
 # Rotation helpers (quaternions are (x, y, z, w), unit, as in ROS geometry_msgs/Quaternion)
 # --------------------------------------------------------------------------------------------
 def matrix_from_quat(q) -> np.ndarray:
-    """Unit quaternion (x, y, z, w) -> 3x3 rotation matrix (float64). ``q`` is normalized first."""
-    x, y, z, w = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ]
-    )
-
-
-def quat_from_matrix(R) -> np.ndarray:
-    """3x3 rotation matrix -> unit quaternion (x, y, z, w) with w >= 0 (Shepperd's method)."""
-    R = np.asarray(R, dtype=np.float64)
-    tr = R[0, 0] + R[1, 1] + R[2, 2]
-    if tr > 0:
-        s = math.sqrt(tr + 1.0) * 2
-        q = [(R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s, 0.25 * s]
-    elif R[0, 0] > R[1, 1] and R[0, 0] > R[2, 2]:
-        s = math.sqrt(1.0 + R[0, 0] - R[1, 1] - R[2, 2]) * 2
-        q = [0.25 * s, (R[0, 1] + R[1, 0]) / s, (R[0, 2] + R[2, 0]) / s, (R[2, 1] - R[1, 2]) / s]
-    elif R[1, 1] > R[2, 2]:
-        s = math.sqrt(1.0 + R[1, 1] - R[0, 0] - R[2, 2]) * 2
-        q = [(R[0, 1] + R[1, 0]) / s, 0.25 * s, (R[1, 2] + R[2, 1]) / s, (R[0, 2] - R[2, 0]) / s]
-    else:
-        s = math.sqrt(1.0 + R[2, 2] - R[0, 0] - R[1, 1]) * 2
-        q = [(R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, 0.25 * s, (R[1, 0] - R[0, 1]) / s]
-    q = np.asarray(q)
-    q /= np.linalg.norm(q)
-    return -q if q[3] < 0 else q
+    """Quaternion (x, y, z, w) -> 3x3 rotation (float64), normalized first: odometry's quaternions
+    drift off unit length. One that cannot be normalized (zero, non-finite) gives NaN, which the
+    sources count as a bad pose. The conversion is calib's (:func:`calib.rig.quat_xyzw_to_matrix`)."""
+    q = np.asarray(q, dtype=np.float64).reshape(4)
+    n = float(np.linalg.norm(q))
+    if not (math.isfinite(n) and n > 0):
+        return np.full((3, 3), np.nan)
+    return quat_xyzw_to_matrix(q / n)
 
 
 def slerp(q0, q1, u: float) -> np.ndarray:
@@ -88,16 +66,6 @@ def slerp(q0, q1, u: float) -> np.ndarray:
     theta = math.acos(min(d, 1.0))
     s = math.sin(theta)
     return (math.sin((1 - u) * theta) / s) * q0 + (math.sin(u * theta) / s) * q1
-
-
-def make_transform(R=None, t=None) -> np.ndarray:
-    """4x4 rigid transform from a 3x3 rotation (default identity) and a translation (default 0)."""
-    T = np.eye(4)
-    if R is not None:
-        T[:3, :3] = R
-    if t is not None:
-        T[:3, 3] = t
-    return T
 
 
 def relative_motion(T_a, T_b) -> tuple[float, float]:
@@ -183,7 +151,7 @@ class PoseHistory:
             if not _is_rotation(T[:3, :3]):
                 self.rejected["not_rotation"] += 1
                 return False
-            p, q = T[:3, 3].copy(), quat_from_matrix(T[:3, :3])
+            p, q = T[:3, 3].copy(), matrix_to_quat_xyzw(T[:3, :3])
         else:
             p = np.asarray(position, dtype=np.float64).reshape(3)
             q = np.asarray(quaternion, dtype=np.float64).reshape(4)

@@ -39,7 +39,7 @@ def main(spec_path: str) -> int:
     from std_msgs.msg import String
 
     from calib import load_rig
-    from edge.poses import quat_from_matrix
+    from calib.rig import matrix_to_quat_xyzw as quat_from_matrix
     from edge.sources.ros2msg import qos_profile, stamp_to_msg
     from edge.sources.synthetic import SyntheticConfig
     from sim.source import SyntheticSource

@@ -7,14 +7,9 @@ import cv2
 import numpy as np
 import pytest
 
-from edge.poses import (
-    PoseHistory,
-    make_transform,
-    matrix_from_quat,
-    quat_from_matrix,
-    relative_motion,
-    slerp,
-)
+from calib.rig import make_transform
+from calib.rig import matrix_to_quat_xyzw as quat_from_matrix
+from edge.poses import PoseHistory, matrix_from_quat, relative_motion, slerp
 
 
 def rot_z(a):
