@@ -93,7 +93,7 @@ GROUPS = {
 }
 
 
-def _numpy_post(out, thr):
+def numpy_post(out, thr):
     """The usual numpy route: confidence mask, class scores, argmax, per-class mask, OpenCV NMS."""
     import cv2
 
@@ -189,7 +189,7 @@ def hotpath_cases(rig_path: str | Path | None = None) -> dict[str, list[tuple[st
     out = md.realistic_output()
     thr = np.full(md.NC, 0.25, np.float32)
     cases["detector post per frame (60,480 rows, 7 classes)"] = [
-        ("numpy mask/argmax + cv2 NMSBoxesBatched", False, lambda: _numpy_post(out, thr)),
+        ("numpy mask/argmax + cv2 NMSBoxesBatched", False, lambda: numpy_post(out, thr)),
         ("edge.postprocess (numba decode + NMS + map back)", True, lambda: postprocess(out, thr, g)),
     ]
     return cases

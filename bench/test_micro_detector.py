@@ -192,17 +192,9 @@ def test_post_numpy_route(benchmark):
     out = realistic_output()
     thr = np.full(NC, 0.25, np.float32)
 
-    def run():
-        x = out[out[:, 4] > thr.min()]
-        sc = x[:, 5:] * x[:, 4:5]
-        j = sc.argmax(1)
-        s = sc[np.arange(len(j)), j]
-        keep = s > thr[j]
-        x, s, j = x[keep], s[keep], j[keep]
-        boxes = np.c_[x[:, 0] - x[:, 2] / 2, x[:, 1] - x[:, 3] / 2, x[:, 2], x[:, 3]]
-        return cv2.dnn.NMSBoxesBatched(boxes, s, j.astype(np.int32), 0.0, 0.45)
+    from bench.hotpath import numpy_post
 
-    benchmark(run)
+    benchmark(numpy_post, out, thr)
 
 
 # --------------------------------------------------------------------------- the full detector (YOLOv5n)
