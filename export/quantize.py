@@ -40,6 +40,8 @@ from pathlib import Path
 
 import numpy as np
 
+from earlap.errors import UserError
+
 log = logging.getLogger(__name__)
 
 TARGETS = ("cpu", "tensorrt")
@@ -375,9 +377,13 @@ def calibration_cache(core_path, reader, cache_path, op_types, method: str = DEF
                                 calibrate_method=_ort_method(method), extra_options=extra)
         reader.rewind()
         with quiet_ort(), contextlib.redirect_stdout(io.StringIO()):  # the collector prints its progress
-            for _ in range(0, n, HISTOGRAM_CHUNK):
-                cal.collect_data(_Chunk(reader, HISTOGRAM_CHUNK))
-            result = cal.compute_data()
+            try:
+                for _ in range(0, n, HISTOGRAM_CHUNK):
+                    cal.collect_data(_Chunk(reader, HISTOGRAM_CHUNK))
+                result = cal.compute_data()
+            except ValueError as exc:  # numpy cannot bin a tensor whose values span almost nothing
+                raise UserError(f"calibration ({calibrator_label(method)}): onnxruntime's histogram failed ({exc}); "
+                                "a near-constant tensor (an untrained model?): use --calibrate minmax") from None
         seen = {k: (h[2], h[3]) for k, h in cal.collector.histogram_dict.items()}
         del cal
     data = {}
