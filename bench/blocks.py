@@ -168,5 +168,36 @@ def readme_blocks(readme: str | Path = ROOT / "README.md") -> dict[str, str]:
     return {"ladder": ladder_block(DEMO_BUNDLE, rel), "demo": demo_block(load_demo_results())}
 
 
-DOCS_BLOCKS = {"docs/daemon.md": lambda: {"jitter": jitter_block(load_jitter_results())}}
+def calibrators_block(results_dir: str | Path = RESULTS) -> str:
+    """Per machine: the ``--calibrate`` methods' calibration time and their mAP50 per INT8 target,
+    from ``calibrators_time.json`` and ``calibrators_map50.json`` (each holds its command and the
+    script that made it)."""
+    L = []
+    for tp in sorted(Path(results_dir).glob("*/calibrators_time.json")):
+        mid = tp.parent.name
+        t = json.loads(tp.read_text())
+        L += [f"`{mid}`: seconds of calibration alone per method, {t['model']} ({t.get('act', '')}) at "
+              f"{t['imgsz'][0]}x{t['imgsz'][1]}, {t['images']} train images; {t['conditions']}. "
+              f"From `bench/results/{mid}/calibrators_time.json` (its `command` and `script`).", "",
+              "| `--calibrate` | seconds | ranges narrower than MinMax's | peak RSS so far, MiB |", "|---|---|---|---|"]
+        L += [f"| `{r['method']}` | {r['seconds']:.1f} | {r['narrower_than_minmax']} of {r['tensors']} | {r['max_rss_mib']} |"
+              for r in t["rows"]]
+        mp = tp.parent / "calibrators_map50.json"
+        if mp.exists():
+            m = json.loads(mp.read_text())
+            fp32 = next((r["map50"] for r in m["rows"] if r.get("graph") == "fp32"), None)
+            by = {}
+            for r in m["rows"]:
+                if "calibrate" in r:
+                    by.setdefault(r["calibrate"], {})[r["target"]] = r["map50"]
+            L += ["", f"{m['what']}; {m['model']}; {m['precision']}; FP32 graph {fp32:.4f}. "
+                      f"From `bench/results/{mid}/calibrators_map50.json` (its `command` and `script`).", "",
+                  "| `--calibrate` | cpu mAP50 | tensorrt mAP50 |", "|---|---|---|"]
+            L += [f"| `{k}` | {v.get('cpu', float('nan')):.4f} | {v.get('tensorrt', float('nan')):.4f} |" for k, v in by.items()]
+        L.append("")
+    return "\n".join(L) if L else "No calibrator measurement committed yet.\n"
+
+
+DOCS_BLOCKS = {"docs/daemon.md": lambda: {"jitter": jitter_block(load_jitter_results())},
+               "docs/export.md": lambda: {"calibrators": calibrators_block()}}
 """The generated blocks of the docs, by file (relative to the repository)."""
