@@ -93,7 +93,7 @@ def test_speed_variants_are_a_table_made_through_the_pipeline(tmp_path, monkeypa
     monkeypatch.setattr(pipeline, "random_model", lambda cfg, nc, seed=0: make_tiny_model().eval())
     monkeypatch.setattr(pipeline, "prune", lambda model, **kw: types.SimpleNamespace(
         model=relu_small, as_dict=lambda: {"target": kw["size"], "achieved": kw["size"], "ratio": 0.1, "round_to": kw["round_to"]}))
-    monkeypatch.setattr(qz, "calibration_cache", lambda core, reader, path, ops: Path(path).write_text("{}"))
+    monkeypatch.setattr(qz, "calibration_cache", lambda core, reader, path, ops, **kw: Path(path).write_text("{}"))
     quantized = {}
     monkeypatch.setattr(qz, "quantize_core", lambda core, out, target, ranges, prec, **kw: quantized.update(
         {Path(core).name.split("-")[0] + " " + target + " " + repr(sorted(kw.items())) + " " + repr(prec): 1}) or onnx.load(str(core)))
