@@ -42,7 +42,7 @@ demo: $(DEMO_STAMP)
 	$(BIN)/python -m edge.demo --duration 60 $(DEMO_ARGS)
 
 test: $(STAMP)
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q --durations=25
 
 bench: $(STAMP)
 	$(BIN)/edge-bench run
