@@ -24,12 +24,13 @@ stalling the camera pipeline.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 
 import numpy as np
 
-from edge.comms import PreparedCrop
+from edge.comms import PreparedCrop, prepare_crop
 from edge.observation import Observation
 
 __all__ = ["OBS_MAGIC", "encode_observation", "decode_message", "end_message", "ObservationSender"]
@@ -128,10 +129,6 @@ class ObservationSender:
 
     def send(self, observed) -> None:
         """``[(Observation, tag), ...]`` from :meth:`edge.pipeline.Pipeline.observe`."""
-        import dataclasses
-
-        from edge.comms import prepare_crop
-
         for obs, _ in observed:
             msg = encode_observation(dataclasses.replace(obs, crop=prepare_crop(self.comms_config, obs), image=None))
             try:
