@@ -219,9 +219,12 @@ class Forwarder:
         outbox = Outbox(self.outbox_path, jsonl_path=None)
         sock = self._socket(ctx)
         in_flight: dict[tuple[str, int], float] = {}
+        waiting = None  # (key, frames, bytes) of the report that waits for the budget: not re-read every poll
         try:
             while not self._stop.is_set():
                 now = time.monotonic()
+                if self._over_budget:  # forget parked reports that were superseded meanwhile
+                    self._over_budget = {k for k in self._over_budget if outbox.state(*k) == "pending"}
                 # 1. fill the window, highest priority first (within the budget)
                 refs = outbox.pending(limit=cfg.window + len(in_flight) + len(self._over_budget))
                 with self._lock:
@@ -234,14 +237,19 @@ class Forwarder:
                         break
                     if ref.key in in_flight or ref.key in self._over_budget:
                         continue
-                    try:
-                        report = outbox.get(ref.object_id, ref.version)
-                    except (KeyError, ValueError) as exc:  # a row we cannot read back: a bug, park it
-                        log.error("forwarder: cannot load %s v%d (%s); marked refused", ref.object_id, ref.version, exc)
-                        outbox.mark_refused(ref.object_id, ref.version, f"unreadable in outbox: {exc}")
-                        continue
-                    frames = encode_report(report)
-                    nbytes = sum(len(f) for f in frames)
+                    if waiting is not None and waiting[0] == ref.key:
+                        frames, nbytes = waiting[1], waiting[2]
+                    else:
+                        try:
+                            report = outbox.get(ref.object_id, ref.version)
+                        except (KeyError, ValueError) as exc:  # a row we cannot read back: a bug, park it
+                            log.error("forwarder: cannot load %s v%d (%s); marked refused", ref.object_id, ref.version,
+                                      exc)
+                            outbox.mark_refused(ref.object_id, ref.version, f"unreadable in outbox: {exc}")
+                            continue
+                        frames = encode_report(report)
+                        nbytes = sum(len(f) for f in frames)
+                    waiting = None
                     if self.budget is not None and not self.budget.allows(nbytes):
                         if not self.budget.fits_ever(nbytes):
                             self._over_budget.add(ref.key)
@@ -252,6 +260,7 @@ class Forwarder:
                                       ref.object_id, ref.version, nbytes, self.budget.window_s, self.budget.capacity)
                             continue
                         self.stats["budget_waits"] += 1
+                        waiting = (ref.key, frames, nbytes)
                         break  # it waits for the budget, and everything of lower priority behind it
                     try:
                         sock.send_multipart(frames, flags=zmq.NOBLOCK, copy=False)
