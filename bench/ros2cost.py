@@ -12,9 +12,9 @@ the simulator's persistent cache):
 2. Through DDS (Fast DDS, one machine): a publisher process sends the frame on N camera topics at
    a rate, the ``ros2`` source subscribes in a second process and its streams are read by one
    thread each (as the daemon's intake does); per variant (Fast DDS's default transports or
-   :data:`LARGE_SHM_XML`, raw / JPEG, best effort / reliable, cameras x Hz) the frames received per
-   camera and second, the share lost, and the CPU of the subscriber process (per frame and in
-   cores) and of the publisher.
+   :data:`LARGE_SHM_PROFILE`, the shipped ``edge/config/fastdds_shm.xml``; raw / JPEG, best
+   effort / reliable, cameras x Hz) the frames received per camera and second, the share lost,
+   and the CPU of the subscriber process (per frame and in cores) and of the publisher.
 
 The machine is not reserved (other work may run beside it: the load average is recorded with each
 variant); CPU time is less disturbed by that than wall time, delivery rates are not.
@@ -38,6 +38,8 @@ from pathlib import Path
 
 import numpy as np
 
+from edge.config import fastdds_profile_path
+
 ROOT = Path(__file__).resolve().parents[1]
 #: (Fast DDS profile, encoding, qos, cameras, hz)
 VARIANTS = (
@@ -55,39 +57,11 @@ VARIANTS = (
     ("large_shm", "jpeg", "sensor_data", 5, 10.0),
 )
 
-#: A Fast DDS profile for raw frames on one computer: a shared-memory segment that holds whole
-#: 3 MB frames (the default segment is 512 KB, so a frame goes as ~47 UDP fragments and best
-#: effort loses the frame with any fragment) and UDP socket buffers of 4 MB for the rest.
-#: Used through FASTDDS_DEFAULT_PROFILES_FILE (docs/sources.md).
-LARGE_SHM_XML = """<?xml version="1.0" encoding="UTF-8" ?>
-<dds xmlns="http://www.eprosima.com">
-  <profiles>
-    <transport_descriptors>
-      <transport_descriptor>
-        <transport_id>shm_large</transport_id>
-        <type>SHM</type>
-        <segment_size>33554432</segment_size>
-        <maxMessageSize>4194304</maxMessageSize>
-      </transport_descriptor>
-      <transport_descriptor>
-        <transport_id>udp_large</transport_id>
-        <type>UDPv4</type>
-        <sendBufferSize>4194304</sendBufferSize>
-        <receiveBufferSize>4194304</receiveBufferSize>
-      </transport_descriptor>
-    </transport_descriptors>
-    <participant profile_name="earlap_large_frames" is_default_profile="true">
-      <rtps>
-        <userTransports>
-          <transport_id>shm_large</transport_id>
-          <transport_id>udp_large</transport_id>
-        </userTransports>
-        <useBuiltinTransports>false</useBuiltinTransports>
-      </rtps>
-    </participant>
-  </profiles>
-</dds>
-"""
+#: The Fast DDS profile of the ``large_shm`` variants: the one the runtime ships
+#: (``edge/config/fastdds_shm.xml``: a shared-memory segment that holds whole 3 MB frames and 4 MB
+#: UDP buffers), given to the subscriber and publisher processes through
+#: FASTDDS_DEFAULT_PROFILES_FILE (docs/sources.md).
+LARGE_SHM_PROFILE = fastdds_profile_path()
 
 
 def _cpu() -> float:
@@ -175,24 +149,15 @@ def per_frame_costs(bgr: np.ndarray, jpeg_quality: int, repeats: int) -> dict:
 def publish_main(spec_path: str) -> int:
     """The publisher process: ``spec`` = {domain_id, frame (npy), encoding, qos, cameras, hz, seconds}."""
     import cv2
-    import rclpy
-    from rclpy.context import Context
-    from rclpy.executors import SingleThreadedExecutor
-    from rclpy.signals import SignalHandlerOptions
     from sensor_msgs.msg import CompressedImage, Image
 
-    from edge.sources.ros2msg import qos_profile, stamp_to_msg
+    from edge.sources.ros2msg import RosNode, qos_profile, stamp_to_msg
 
     spec = json.loads(Path(spec_path).read_text())
     bgr = np.load(spec["frame"])
     h, w = bgr.shape[:2]
-    ctx = Context()
-    rclpy.init(context=ctx, domain_id=int(spec["domain_id"]), signal_handler_options=SignalHandlerOptions.NO)
-    node = rclpy.create_node("earlap_bench_publisher", context=ctx, start_parameter_services=False, enable_rosout=False)
-    ex = SingleThreadedExecutor(context=ctx)
-    ex.add_node(node)
-    spin = threading.Thread(target=ex.spin, daemon=True)
-    spin.start()
+    ros = RosNode("earlap_bench_publisher", "", int(spec["domain_id"]), "bench.ros2cost")
+    node = ros.node
     qos = qos_profile(spec["qos"], 5)
     if spec["encoding"] == "jpeg":
         msg = CompressedImage()
@@ -228,10 +193,7 @@ def publish_main(spec_path: str) -> int:
     wall = time.monotonic() - t0
     print(json.dumps({"sent": n, "wall_s": round(wall, 3), "cpu_s": round(_cpu() - c0, 3)}), flush=True)
     sys.stdin.readline()  # "quit"
-    ex.shutdown(timeout_sec=1.0)
-    spin.join(2.0)
-    node.destroy_node()
-    ctx.try_shutdown()
+    ros.close()
     return 0
 
 
@@ -381,8 +343,6 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory() as d:
         fp = Path(d) / "frame.npy"
         np.save(fp, bgr)
-        xml = Path(d) / "fastdds_large_shm.xml"
-        xml.write_text(LARGE_SHM_XML)
         for profile in ("default", "large_shm"):
             ks = [k for k in chosen if VARIANTS[k][0] == profile]
             if not ks:
@@ -391,7 +351,7 @@ def main(argv=None) -> int:
             env = {**os.environ, "PYTHONPATH": str(ROOT)}
             env.pop("FASTDDS_DEFAULT_PROFILES_FILE", None)
             if profile == "large_shm":
-                env["FASTDDS_DEFAULT_PROFILES_FILE"] = str(xml)
+                env["FASTDDS_DEFAULT_PROFILES_FILE"] = str(LARGE_SHM_PROFILE)
             cmd = [sys.executable, "-m", "bench.ros2cost", "--child", str(fp), "--variants",
                    ",".join(str(k + 1) for k in ks), "--seconds", str(args.seconds), "--jpeg-quality", str(args.jpeg_quality)]
             r = subprocess.run(cmd, cwd=str(ROOT), env=env, capture_output=True, text=True)
@@ -409,7 +369,8 @@ def main(argv=None) -> int:
         "command": "python -m bench.ros2cost " + " ".join(argv if argv is not None else sys.argv[1:]),
         "machine": info, "machine_shared": "not reserved: other processes ran beside it (loadavg per variant)",
         "loadavg_at_start": [round(x, 2) for x in os.getloadavg()],
-        "fastdds_large_shm_profile": LARGE_SHM_XML,
+        "fastdds_large_shm_profile": LARGE_SHM_PROFILE.read_text(),
+        "fastdds_large_shm_profile_file": str(LARGE_SHM_PROFILE.relative_to(ROOT)),
         "per_frame": costs, "transport": rows,
     }
     from earlap.atomic import atomic_write_json

@@ -305,3 +305,10 @@ def demo_config_path() -> Path:
 
 def example_config_path() -> Path:
     return Path(__file__).parent / "config" / "daemon.example.yaml"
+
+
+def fastdds_profile_path() -> Path:
+    """The shipped Fast DDS profile for raw frames on one computer (a large shared-memory segment;
+    docs/sources.md): point FASTDDS_DEFAULT_PROFILES_FILE (Fast DDS 3) or
+    FASTRTPS_DEFAULT_PROFILES_FILE (Fast DDS 2) at it in every process of the robot."""
+    return Path(__file__).parent / "config" / "fastdds_shm.xml"

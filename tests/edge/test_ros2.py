@@ -337,6 +337,36 @@ def test_without_rclpy_one_line_naming_the_extra(world, tmp_path):
     assert len(lines) == 1 and "pip install 'earlap-edge[ros2]'" in lines[0] and "sources[0]" in lines[0], r.stderr
 
 
+def test_the_shipped_fastdds_profile_is_the_measured_one_and_fast_dds_loads_it():
+    """edge/config/fastdds_shm.xml is the profile bench/ros2cost.py measured (the committed result
+    records the XML it ran with; comments aside, the same elements), and a participant started
+    with FASTDDS_DEFAULT_PROFILES_FILE pointing at it maps a shared-memory segment of its size."""
+    import xml.etree.ElementTree as ET
+
+    from edge.config import fastdds_profile_path
+
+    path = fastdds_profile_path()
+    shipped = ET.canonicalize(path.read_text(), strip_text=True)
+    results = sorted((ROOT / "bench" / "results").glob("*/ros2cost.json"))
+    assert results
+    for r in results:
+        measured = json.loads(r.read_text())["fastdds_large_shm_profile"]
+        assert ET.canonicalize(measured, strip_text=True) == shipped, r
+    seg = int(ET.fromstring(path.read_text()).find(".//{*}segment_size").text)
+    code = ("import os, sys, time\n"
+            "from edge.sources.ros2msg import RosNode\n"
+            "before = set(os.listdir('/dev/shm'))\n"
+            "r = RosNode('earlap_profile_probe', '', int(sys.argv[1]), 'test')\n"
+            "time.sleep(0.3)\n"
+            "new = [os.path.getsize('/dev/shm/' + f) for f in set(os.listdir('/dev/shm')) - before]\n"
+            "r.close()\n"
+            "print(max(new, default=0))\n")
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "FASTDDS_DEFAULT_PROFILES_FILE": str(path)}
+    r = subprocess.run([sys.executable, "-c", code, str(DOMAIN)], capture_output=True, text=True, env=env, timeout=120)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert int(r.stdout.split()[-1]) >= seg, (r.stdout, r.stderr[-2000:])  # the default segment is ~0.5 MB
+
+
 # --------------------------------------------------------------------------------------------- over DDS
 
 
