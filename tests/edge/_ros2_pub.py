@@ -30,17 +30,13 @@ import numpy as np
 
 def main(spec_path: str) -> int:
     spec = json.loads(Path(spec_path).read_text())
-    import rclpy
-    from rclpy.context import Context
-    from rclpy.executors import SingleThreadedExecutor
-    from rclpy.signals import SignalHandlerOptions
     from nav_msgs.msg import Odometry
     from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2, PointField
     from std_msgs.msg import String
 
     from calib import load_rig
     from calib.rig import matrix_to_quat_xyzw as quat_from_matrix
-    from edge.sources.ros2msg import qos_profile, stamp_to_msg
+    from edge.sources.ros2msg import RosNode, qos_profile, stamp_to_msg
     from edge.sources.synthetic import SyntheticConfig
     from sim.source import SyntheticSource
 
@@ -49,13 +45,8 @@ def main(spec_path: str) -> int:
     runner = SyntheticSource(cfg, rig, progress=False)()
     offset = float(spec.get("stamp_offset", 1000.0))
 
-    ctx = Context()
-    rclpy.init(context=ctx, domain_id=int(spec["domain_id"]), signal_handler_options=SignalHandlerOptions.NO)
-    node = rclpy.create_node("earlap_test_publisher", context=ctx, start_parameter_services=False, enable_rosout=False)
-    executor = SingleThreadedExecutor(context=ctx)
-    executor.add_node(node)
-    spin = threading.Thread(target=executor.spin, daemon=True)
-    spin.start()
+    ros = RosNode("earlap_test_publisher", "", int(spec["domain_id"]), "tests/edge/_ros2_pub.py")
+    node = ros.node
     qos = qos_profile(spec.get("qos", "reliable"), 10)
     log_f = open(spec["log"], "a", buffering=1)
     log_lock = threading.Lock()
@@ -248,10 +239,7 @@ def main(spec_path: str) -> int:
     for s, t in threads:
         t.join(2.0)
     ext.join(2.0)
-    executor.shutdown(timeout_sec=1.0)
-    spin.join(2.0)  # before the node goes (else the process aborts at exit)
-    node.destroy_node()
-    ctx.try_shutdown()
+    ros.close()
     log_f.close()
     return 0
 
