@@ -96,6 +96,7 @@ sources:                        # at least one; each camera from exactly one sou
   #   cameras: {front: /front/color/image_raw}   # null: the rig's topics; or {front: {topic: T, type: auto, camera_info: auto}}
   #                             #   type: auto | image | compressed; camera_info: auto (beside the image topic) | TOPIC | null
   #   lidar: auto               # PointCloud2 topic; auto: the rig LiDAR's topic; null: none
+  #   lidar_frame: auto         # header.frame_id clouds must have; auto: the rig LiDAR's name; null: any (another refuses at start, is counted after)
   #   odometry: auto            # Odometry topic; auto: the only one published at start; null: none
   #   odom_frame: odom          # header.frame_id odometry must have (null: any): another refuses at start, is counted after
   #   base_frame: base_link     # child_frame_id odometry must have (null: any)

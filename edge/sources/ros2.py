@@ -32,12 +32,14 @@ At start (the loader, before anything runs; every refusal is one :class:`UserErr
 * each camera's ``CameraInfo`` (``camera_info: check``, the default) is compared with the rig
   camera: size, the camera matrix (``info_tol_px``) and distortion (``info_tol_dist``); a
   mismatch refuses with the numbers (``warn``: logged; ``ignore``: not subscribed);
-* the first odometry message is checked against ``odom_frame`` / ``base_frame`` and the first
-  cloud for float x y z fields, when they arrive within ``start_timeout_s``.
+* the first odometry message is checked against ``odom_frame`` / ``base_frame``, and the first
+  cloud against ``lidar_frame`` (``auto``: the rig LiDAR's name, whose ``T_base_lidar`` the range
+  estimate uses) and for float x y z fields, when they arrive within ``start_timeout_s``.
 
 While running nothing is fatal: a frame of the wrong size, encoding or layout, a zero stamp, a
-cloud that does not parse, odometry in another frame are counted in ``stream.stats``
-(``rejected_reasons``, the :class:`~edge.types.FrameError` reason keys) and, for cameras and the
+cloud that does not parse or is in another frame than ``lidar_frame``, odometry in another frame
+are counted in ``stream.stats`` (``rejected_reasons``, the :class:`~edge.types.FrameError` reason
+keys; ``frame`` for a frame id) and, for cameras and the
 LiDAR, delivered as a bad item the daemon counts too. A topic that goes silent simply delivers
 nothing: the scheduler sees a stalled camera, the scan buffer a LiDAR dropout, exactly as with
 any other source, and the camera rejoins when messages come back.
@@ -107,6 +109,8 @@ class Ros2Config(_Model):
     cameras: dict[str, Ros2Camera] | None = Field(
         None, description="rig camera -> image topic (or {topic, type, camera_info}); null: every rig camera's topic")
     lidar: str | None = Field("auto", description="PointCloud2 topic; auto: the rig LiDAR's topic; null: none")
+    lidar_frame: str | None = Field("auto", description="the header.frame_id clouds must have; auto: the rig LiDAR's "
+                                                        "name; null: any")
     odometry: str | None = Field("auto", description="Odometry topic; auto: the only one published at start; null: none")
     odom_frame: str | None = Field(None, description="the header.frame_id odometry must have (e.g. odom); null: any")
     base_frame: str | None = Field(None, description="the child_frame_id odometry must have (e.g. base_link); null: any")
@@ -232,8 +236,16 @@ class _CameraStream(_TopicStream):
 
 
 class _LidarStream(_TopicStream):
+    def __init__(self, info, topic, msg_cls, depth, owner, frame: str | None):
+        super().__init__(info, topic, msg_cls, depth, owner)
+        self.frame = frame
+
     def convert(self, msg, seq):
         stamp = stamp_of(msg.header.stamp)
+        why = _cloud_frame_problem(msg, self.frame)
+        if why:
+            self._reject("frame", why)
+            return Scan(stamp, seq, None, meta={"bad": why})  # counted by the daemon as a bad scan
         try:
             if not stamp > 0:
                 raise BadMessage("header stamp is zero")
@@ -264,6 +276,12 @@ class _OdometryStream(_TopicStream):
             self._reject("pose", str(exc))
             return None
         return Pose(stamp, T, seq, frame=msg.header.frame_id or "odom")
+
+
+def _cloud_frame_problem(msg, frame: str | None) -> str | None:
+    if frame is not None and msg.header.frame_id.lstrip("/") != frame.lstrip("/"):
+        return f"cloud in frame {msg.header.frame_id!r}, configured lidar_frame is {frame!r}"
+    return None
 
 
 def _odom_frame_problem(msg, odom_frame, base_frame) -> str | None:
@@ -375,6 +393,9 @@ class Ros2Source(SourceLoader):
             lidar = rig.lidar.topic if rig.lidar is not None and rig.lidar.topic else None
         if lidar and rig.lidar is None:
             raise UserError(f"{where}: lidar topic {lidar!r} given but the rig has no LiDAR; add one to the rig or set lidar: null")
+        lidar_frame = cfg.lidar_frame
+        if lidar_frame == "auto":
+            lidar_frame = rig.lidar.name if rig.lidar is not None else None
 
         # 1. the graph: the publishers of every topic whose type matters
         wanted = {node.resolve(c.topic): ("camera", n) for n, c in cams.items()}
@@ -459,7 +480,7 @@ class Ros2Source(SourceLoader):
         if lidar:
             topic = node.resolve(lidar)
             streams.append(_LidarStream(StreamInfo(rig.lidar.name, "lidar", None, detail=f"ros2 {topic} ({CLOUD_TYPE})"),
-                                        topic, PointCloud2, cfg.depth, shared))
+                                        topic, PointCloud2, cfg.depth, shared, lidar_frame))
         if odom:
             streams.append(_OdometryStream(StreamInfo("odometry", "odometry", None, detail=f"ros2 {odom} ({ODOM_TYPE})"),
                                            odom, Odometry, cfg.depth, shared, cfg.odom_frame, cfg.base_frame))
@@ -523,6 +544,14 @@ class Ros2Source(SourceLoader):
                 except BadMessage as exc:
                     raise UserError(f"{where}: {node.resolve(lidar)}: {exc}; the LiDAR needs float32 x, y, z fields "
                                     "(check the driver's point type)") from None
+                why = _cloud_frame_problem(first, lidar_frame)
+                if why:
+                    auto = " (auto: the rig LiDAR's name)" if cfg.lidar_frame == "auto" else ""
+                    raise UserError(f"{where}: {node.resolve(lidar)}: {why}{auto}; set lidar_frame to the driver's frame "
+                                    "(the rig's T_base_lidar must be that frame's), null for any, or republish the cloud")
+            elif lidar_frame is not None:
+                log.warning("%s: no cloud on %s within %.1f s: its frame is checked per message (counted rejections)",
+                            where, node.resolve(lidar), cfg.start_timeout_s)
         for s in streams:  # what the first frame says about the pixel format (the rate plan's conversion cost)
             if isinstance(s, _CameraStream) and not s.compressed:
                 first = s.peek()

@@ -455,6 +455,9 @@ def test_start_up_refusals_are_one_line(world, caplog):
     # a cloud without x y z floats
     msg = _refusal(world, lidar="/bad/points")
     assert "/bad/points: PointCloud2 without x y z fields (has a, b, c)" in msg
+    # a cloud in another frame than the rig LiDAR's (the publisher's clouds are in "lidar", its name)
+    msg = _refusal(world, lidar_frame="os_sensor")
+    assert "/lidar/points: cloud in frame 'lidar', configured lidar_frame is 'os_sensor'" in msg and "null for any" in msg
     # odometry in another frame
     msg = _refusal(world, odom_frame="map")
     assert "odometry in frame 'odom', configured odom_frame is 'map'" in msg
@@ -477,6 +480,9 @@ def test_running_rejections_are_counted_not_fatal(world, tmp_path):
     try:
         odo = next(s for s in runner.streams if s.info.kind == "odometry")
         odo.odom_frame = "map"  # as if the odometry changed frames while running
+        lid = next(s for s in runner.streams if s.info.kind == "lidar")
+        assert lid.frame == "lidar"  # auto: the rig LiDAR's name
+        lid.frame = "os_sensor"  # as if the driver's frame changed
         got = _read_for(runner, 2.0)
         stats = {s.info.name: dict(s.stats) for s in runner.streams}
     finally:
@@ -485,7 +491,11 @@ def test_running_rejections_are_counted_not_fatal(world, tmp_path):
     assert len(bad) >= 5 and all(f.image is None and f.meta["reason"] == "size" for f in bad)
     assert stats["front"]["rejected_reasons"] == {"size": len(bad)}
     assert got["odometry"] == [] and stats["odometry"]["rejected_reasons"]["frame"] >= 10
-    assert len(got["lidar"]) >= 2  # the other streams carry on
+    # clouds in another frame: bad scans (the daemon counts them too), one line each, the stream goes on
+    scans = got["lidar"]
+    assert len(scans) >= 2 and stats["lidar"]["rejected_reasons"] == {"frame": len(scans)}
+    assert all(sc.points is None and sc.meta["bad"] == "cloud in frame 'lidar', configured lidar_frame is 'os_sensor'"
+               for sc in scans)
 
 
 def _outputs_listener(domain: int):
