@@ -366,11 +366,11 @@ class Daemon(Assembly):
             flushed = self.forwarder.stop(flush_timeout_s=self.cfg.transport.flush_timeout_s)
         if self.sender is not None:  # the end message: the mapper commits what f4 holds and stops
             self.sender.close(frames=self.pipeline.counts.frames)
+        for o in self.outputs:  # before the summary: it records what they published, all of it
+            o.close()
         summary = run_summary(self, self.cpu.snapshot(), flushed, stuck)
         if self.metrics is not None:
             self.metrics.stop()
-        for o in self.outputs:
-            o.close()
         for r in self.runners:
             for s in r.streams:
                 if s.info.name not in stuck:
