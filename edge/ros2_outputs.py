@@ -22,7 +22,9 @@ one executor thread that runs the diagnostics timer:
 
 The daemon calls :meth:`Ros2Outputs.reports` after each commit and :meth:`Ros2Outputs.detections`
 after each detection batch, both from its pipeline thread; a publish that fails is counted
-(``ros2_output_failed``), never raised.
+(``ros2_output_failed``), never raised. ``summary.json`` has ``ros2_outputs``: per output the
+messages published and failed (:meth:`Ros2Outputs.summary`; the ``DELETEALL`` that opens a run is
+not counted).
 """
 
 from __future__ import annotations
@@ -173,11 +175,15 @@ class Ros2Outputs:
         self.cfg = cfg
         self.daemon = daemon
         self.ids: dict = {}
-        self.stats = {"markers": 0, "reports": 0, "diagnostics": 0, "detections": 0, "failed": 0}
+        #: per output: messages published (a MarkerArray, a report header, a DiagnosticArray, a
+        #: frame's detections) and publishes that failed; ``summary()`` puts them in summary.json
+        self.stats = {"published": {}, "failed": {}}
+        self.acked_at_close: dict[str, bool] | None = None
         self._lock = threading.Lock()
         self._timer = None
         self.ros = RosNode(cfg.node_name, cfg.namespace, cfg.domain_id, where)
         node = self.ros.node
+        self.node_fqn, self.domain_id = node.get_fully_qualified_name(), self.ros.context.get_domain_id()
         qos = qos_profile(cfg.qos, cfg.depth)
         self._pub = {}
         try:
@@ -198,9 +204,11 @@ class Ros2Outputs:
             from earlap.errors import UserError
 
             raise UserError(f"{where}: cannot create a publisher: {exc}; fix the topic names") from None
+        self.stats = {"published": {k: 0 for k in self._pub}, "failed": {k: 0 for k in self._pub}}
 
     def _failed(self, what: str, exc: Exception) -> None:
-        self.stats["failed"] += 1
+        f = self.stats["failed"]
+        f[what] = f.get(what, 0) + 1
         self.daemon.count("ros2_output_failed", detail=f"publishing {what}: {type(exc).__name__}: {exc}")
 
     def start(self) -> None:
@@ -221,7 +229,7 @@ class Ros2Outputs:
         try:
             self._pub[key].publish(msg)
             if count:
-                self.stats[key] += 1
+                self.stats["published"][key] += 1
         except Exception as exc:  # a context shut down under us, a serialization bug
             self._failed(key, exc)
 
@@ -281,9 +289,19 @@ class Ros2Outputs:
         if linger_s > 0 and not self.ros.closed:
             from rclpy.duration import Duration
 
-            for pub in self._pub.values():
+            self.acked_at_close = {}
+            for key, pub in self._pub.items():
                 try:
-                    pub.wait_for_all_acked(Duration(seconds=linger_s))
+                    self.acked_at_close[key] = bool(pub.wait_for_all_acked(Duration(seconds=linger_s)))
                 except Exception:
-                    pass
+                    self.acked_at_close[key] = False
         self.ros.close()
+
+    def summary(self) -> dict:
+        """summary.json's ``ros2_outputs``: per output its topic, the messages published and the
+        publishes that failed, and (after :meth:`close`) whether every subscriber acknowledged
+        everything within the linger (reliable QoS; None: not closed yet)."""
+        topics = {k: getattr(self.cfg, k) for k in self._pub}
+        return {"node": self.node_fqn, "domain_id": self.domain_id, "qos": self.cfg.qos, "topics": topics,
+                "published": dict(self.stats["published"]), "failed": dict(self.stats["failed"]),
+                "failed_total": sum(self.stats["failed"].values()), "acked_at_close": self.acked_at_close}

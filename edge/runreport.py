@@ -249,6 +249,7 @@ def run_summary(d, cpu: dict, flushed, stuck: list[str]) -> dict:
                     "outbox_path": str(d.outbox_path), "forwarder_flushed": flushed,
                     "forwarder": dict(d.forwarder.stats) if d.forwarder else None,
                     "link": link_summary(d.forwarder)},
+        "ros2_outputs": next((o.summary() for o in d.outputs if hasattr(o, "summary")), None),
         "ground_truth": d.gt_score.summary(p.latest) if d.gt_score is not None else None,
         "cpu": cpu_summary(cpu),
         "memory": {"rss_bytes": mem.get("VmRSS"), "rss_anon_bytes": mem.get("RssAnon"), "rss_file_bytes": mem.get("RssFile"),

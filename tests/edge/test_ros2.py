@@ -498,6 +498,44 @@ def test_running_rejections_are_counted_not_fatal(world, tmp_path):
                for sc in scans)
 
 
+def test_outputs_count_what_they_publish_and_what_fails():
+    """Ros2Outputs.summary(): per output the messages published and the publishes that failed
+    (counted with the daemon too, never raised); summary.json carries it as ros2_outputs."""
+    from types import SimpleNamespace
+
+    from edge.ros2_outputs import Ros2Outputs, Ros2OutputsConfig
+
+    counted = []
+    daemon = SimpleNamespace(count=lambda kind, n=1, detail=None: counted.append((kind, detail)))
+    cfg = Ros2OutputsConfig(enabled=True, domain_id=DOMAIN, node_name="earlap_test_counts", diagnostics=None,
+                            markers="/earlap/test_counts/objects", reports="/earlap/test_counts/reports",
+                            detections="/earlap/test_counts/detections")
+    out = Ros2Outputs(cfg, daemon)
+
+    def report(oid):
+        return SimpleNamespace(object_id=oid, label=0, position=(1.0, 2.0, 0.5), last_stamp=1001.0,
+                               median_confidence=0.8, n_obs=3, header_json=lambda: b'{"object_id": "%s"}' % oid.encode())
+
+    try:
+        out.start()  # the DELETEALL: not counted
+        out.reports([report("a"), report("b")])
+        assert out.summary()["published"] == {"markers": 1, "reports": 2, "detections": 0}
+
+        def refuse(msg):
+            raise RuntimeError("context shut down")
+
+        out._pub["reports"] = SimpleNamespace(publish=refuse)
+        out.reports([report("c")])
+    finally:
+        out.close(linger_s=0.2)
+    s = out.summary()
+    assert s["published"] == {"markers": 2, "reports": 2, "detections": 0}
+    assert s["failed"] == {"markers": 0, "reports": 1, "detections": 0} and s["failed_total"] == 1
+    assert s["topics"]["reports"] == "/earlap/test_counts/reports" and s["domain_id"] == DOMAIN
+    assert s["acked_at_close"]["markers"] is True and s["acked_at_close"]["reports"] is False  # the stub has no acks
+    assert counted == [("ros2_output_failed", "publishing reports: RuntimeError: context shut down")]
+
+
 def _outputs_listener(domain: int):
     """A separate node that records what the daemon publishes."""
     from diagnostic_msgs.msg import DiagnosticArray
@@ -566,6 +604,12 @@ def test_daemon_runs_on_ros2_topics_and_publishes_its_results(world, tmp_path):
         assert (round(sp.color.b * 255), round(sp.color.g * 255), round(sp.color.r * 255)) == cls.colors_bgr[0]
         assert lb.text == f"{h['label']} {h['median_confidence']:.2f} n={h['n_obs']}"
         assert h["schema"] and h["robot_id"] == "test"
+    # summary.json counts what was published: what the listener received
+    pub = s["ros2_outputs"]
+    assert pub["failed_total"] == 0 and pub["published"]["reports"] == len(headers), pub
+    assert pub["published"]["markers"] == sum(1 for a in arrays if any(m.ns == "earlap/objects" for m in a.markers))
+    assert pub["published"]["detections"] == len(rec["detections"]) and pub["acked_at_close"]["reports"] is True
+    assert pub["published"]["diagnostics"] >= len(rec["diagnostics"]) >= 5  # the first may precede the match
     # diagnostics at 1 Hz: the daemon and every camera; rear_left not active while silent
     diags = rec["diagnostics"]
     assert len(diags) >= 5
