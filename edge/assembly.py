@@ -47,7 +47,8 @@ class Assembly:
             r.close()
         if self.sender is not None:
             self.sender.close(linger_s=0.0)
-        for part in (self.metrics, self.detector, self.solver, *self.outputs):
+        for part in (self.metrics, self.detector, self.solver, *self.outputs,
+                     *(d for d in getattr(self, "fallbacks", {}).values() if d is not self.detector)):
             if part is not None:
                 try:
                     part.close()
@@ -63,9 +64,9 @@ class Assembly:
         self._open_sources()
         self._open_pipeline()
         if self.role == "detector":  # f3, f4, the outbox and the link are the mapper's
-            from edge.obswire import ObservationSender
+            from edge.obswire import make_sender
 
-            self.sender = ObservationSender(cfg.split.endpoint, cfg.filters.comms, cfg.split.hwm)
+            self.sender = make_sender(cfg.split, cfg.filters.comms)  # split.transport: zmq or ros2
         else:
             self._open_outbox()
         if cfg.transport.enabled and self.role == "all":
@@ -193,9 +194,9 @@ class Assembly:
         except OSError as exc:
             raise UserError(f"outbox {self.outbox_path}: cannot create its folder ({exc.strerror})") from None
 
-    def make_detector(self, size):
-        """The detector of one rung of the bundle, with the config's settings."""
-        return make_detector(self.cfg, self.bundle.root, size)
+    def make_detector(self, size, graph: str | None = None):
+        """The detector of one rung of the bundle, with the config's settings (``graph``: that key)."""
+        return make_detector(self.cfg, self.bundle.root, size, graph)
 
     def _adopt(self, det) -> None:
         """Use ``det``: its classes mapped onto the artifact catalogue, its thresholds t_l."""

@@ -44,7 +44,7 @@ from edge.config import DaemonConfig
 from edge.intake import Intake, lower_priority
 from edge.logutil import ErrorCounts
 from edge.metrics import CpuMeter, MetricsServer
-from edge.rateplan import InfeasiblePlan, choose_rung, nv12_conversion_ms, sample_frames
+from edge.rateplan import InfeasiblePlan, choose_rung, intake_load_for, nv12_conversion_ms, sample_frames
 from edge.runreport import run_summary, snapshot, status_line
 from edge.feasibility import PlanAnalysis
 from edge.scheduler import MonotonicClock, Scheduler
@@ -100,6 +100,9 @@ class Daemon(Assembly):
         self.analysis: PlanAnalysis | None = None
         self.rate_cfg = cfg.rate
         self.ladder: dict | None = None
+        self.governor = None  # edge.governor.RungGovernor when lower rungs are open to step down to
+        self.fallbacks: dict[str, object] = {}  # rung name -> its detector (the chosen one included)
+        self._governor_warned = False
         # the run's own state
         self.scheduler: Scheduler | None = None
         self.cpu = CpuMeter()
@@ -124,17 +127,54 @@ class Daemon(Assembly):
         self.rate_cfg = rc.model_copy(update={"overhead_ms": rc.overhead_ms + conv_ms})
         echo(f"rate plan: conversion {conv_ms:.2f} ms + allowance {rc.overhead_ms:.2f} ms per inference; "
              f"{len(self.rungs)} rung(s) in {self.bundle.root}")
+        streams = self.camera_streams
+        load = intake_load_for(self.rig, self.cameras, self.cfg,
+                               rates={c: s.info.rate_hz for c, s in streams.items() if s.info.rate_hz},
+                               formats={c: s.info.pixel_format for c, s in streams.items()})
         try:
             choice = choose_rung(self.rungs, self.detector, self.make_detector,
                                  sample_frames(self.rig, self.cameras, len(self.cameras)), self.rate_cfg, self.mode,
-                                 pinned=self.cfg.detector.graph is not None, echo=echo)
+                                 pinned=self.cfg.detector.graph is not None, echo=echo, load=load)
         except InfeasiblePlan as exc:  # the closest rung is kept (and released by close())
             self._adopt(exc.choice.detector)
             self.analysis, self.ladder = exc.choice.analysis, exc.choice.ladder
             raise
         self._adopt(choice.detector)
         self.analysis, self.ladder = choice.analysis, choice.ladder
+        self._open_fallbacks(choice.size, echo)
         return self.analysis
+
+    def _open_fallbacks(self, size, echo) -> None:
+        """The rungs below the chosen one, opened now (not in the run, where opening and timing a
+        graph would take the inference's cores), for :class:`edge.governor.RungGovernor`."""
+        rc, a = self.cfg.rate, self.analysis
+        lower = [s for s, _ in self.rungs if s[0] * s[1] < size[0] * size[1]]
+        if not (rc.step_down and a.feasible and lower) or self.cfg.detector.graph is not None:
+            return
+        from edge.governor import RungGovernor
+
+        names = [f"{size[0]}x{size[1]}"]
+        self.fallbacks = {names[0]: self.detector}
+        top = self.detector.graph
+        for s in lower:
+            # the form that was fastest here is the one to run below (no timing run in the start-up for it)
+            same = [k for k, g in self.bundle.graphs_at(s).items()
+                    if g.target == top.target and (g.form or g.precision) == (top.form or top.precision)]
+            det = self.make_detector(s, same[0] if same else None)
+            if same:
+                det.selection["reason"] = f"the form of the rung above ({top.form or top.precision}), for stepping down"
+            if list(det.names) != list(self.detector.names):  # one bundle, one model: cannot differ, but a swap must not remap
+                det.close()
+                break
+            name = f"{s[0]}x{s[1]}"
+            self.fallbacks[name] = det
+            names.append(name)
+        opt = a.plan
+        allowed = opt.budget_s / opt.runs_per_period - opt.overhead_s
+        self.governor = RungGovernor(names, allowed, window=rc.step_down_window, strikes=rc.step_down_strikes)
+        echo(f"step-down: if a block of {rc.step_down_window} runs has its p95 above {1e3 * allowed:.1f} ms "
+             f"{rc.step_down_strikes} times in a row, the detector steps to "
+             + ", then ".join(f"{n} ({self.fallbacks[n].graph_key})" for n in names[1:]))
 
     def _conversion_ms(self) -> float:
         if not any(s.info.pixel_format == "nv12" for s in self.camera_streams.values()):
@@ -169,6 +209,19 @@ class Daemon(Assembly):
         cpu.add("detector.onnx_caller", max(0.0, (t2 - t1) - pre - post))
         self.last_latency_ms = tm.get("pre_ms", 0) + tm.get("infer_ms", 0) + tm.get("post_ms", 0)
         self.det_latency.append(self.last_latency_ms)
+        gov = self.governor
+        if gov is not None and len(frames) == self.analysis.plan.frames_per_run:
+            nxt = gov.observe(self.last_latency_ms / 1e3, time.monotonic() - (self.t_run0 or 0.0))
+            if nxt is not None:
+                step = gov.steps[-1]
+                self.detector = self.fallbacks[nxt]  # same model and classes: the pipeline's class map holds
+                log.warning("detector: run p95 %.1f ms above the allowed %.1f ms for %d blocks of %d runs: stepped down "
+                            "from rung %s to %s (%s)", step.p95_ms, step.allowed_ms, gov.strikes, gov.window,
+                            step.from_rung, step.to_rung, self.detector.graph_key)
+            elif gov.exhausted and not self._governor_warned:
+                self._governor_warned = True
+                log.warning("detector: run p95 above the allowed %.1f ms on the lowest rung %s: nothing left to step "
+                            "down to (the deadline misses in the summary say what it cost)", 1e3 * gov.allowed_s, gov.current)
         return res
 
     def on_result(self, cam, wframe, dets, t_start, t_done, kind) -> None:
@@ -379,6 +432,9 @@ class Daemon(Assembly):
                     except Exception:
                         pass
         self.detector.close()
+        for det in self.fallbacks.values():
+            if det is not self.detector:
+                det.close()
         if self.solver is not None:
             self.solver.close()
         atomic_write_json(self.out_dir / "summary.json", summary)

@@ -67,6 +67,14 @@ class RateConfig(BaseModel):
     warmup_runs: int = Field(2, ge=0, description="detector runs discarded before measuring")
     measure_runs: int = Field(30, ge=1, description="detector runs measured per plan (feasibility uses their 95th percentile)")
     stall_after_s: float = Field(0.3, gt=0, description="a camera with no frame for this long leaves the cycle")
+    intake_load: bool = Field(True, description="measure the plan while the intake's own per-frame work (every camera's "
+                              "sharpness at its frame rate, at the intake threads' priority) runs beside it (edge.rateplan.IntakeLoad)")
+    intake_load_hz: float = Field(25.0, gt=0, le=240, description="frame rate the intake load assumes for a camera "
+                                  "whose stream does not state its own")
+    step_down: bool = Field(True, description="while running, step down to the next lower rung of the ladder when the "
+                            "detector's run time no longer fits the plan (edge.governor; never back up within a run)")
+    step_down_window: int = Field(25, ge=5, description="runs per block the governor judges by their 95th percentile")
+    step_down_strikes: int = Field(2, ge=1, description="blocks in a row over the allowed run time before a step down")
     extra: ExtraConfig = Field(default_factory=ExtraConfig)
 
     @property

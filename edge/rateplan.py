@@ -7,10 +7,17 @@ after a 5-run screen that drops a rung whose median is already far over it) and 
 rung whose plan is feasible; strict mode refuses (:class:`InfeasiblePlan`) when none is, best
 effort takes the one with the least deficit. The choice and what it costs in val mAP50 against
 the top rung are printed and returned for the run summary (docs/daemon.md, "Choosing a rung").
+
+The measurement runs under the load the run will add to it (:class:`IntakeLoad`, ``rate.intake_load``):
+on a 2-core computer the 2-thread inference stretches whenever the camera threads take a core, so
+a latency measured on an idle machine promises more than the run can keep (measured: docs/daemon.md,
+"Measuring under the intake's load").
 """
 
 from __future__ import annotations
 
+import contextlib
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -20,7 +27,7 @@ import numpy as np
 from earlap.errors import UserError
 from edge.feasibility import PlanAnalysis, analyze, measure_latency
 
-__all__ = ["InfeasiblePlan", "RungChoice", "choose_rung", "make_detector", "measure_rung", "nv12_conversion_ms", "rung_order",
+__all__ = ["InfeasiblePlan", "IntakeLoad", "RungChoice", "choose_rung", "make_detector", "measure_rung", "nv12_conversion_ms", "rung_order",
            "sample_frames"]
 
 SCREEN_RUNS = 5
@@ -33,14 +40,15 @@ class InfeasiblePlan(UserError):
     choice: "RungChoice | None" = None
 
 
-def make_detector(cfg, bundle_root, size):
-    """The detector of one rung of the bundle, with the daemon config's ``detector`` settings."""
+def make_detector(cfg, bundle_root, size, graph: str | None = None):
+    """The detector of one rung of the bundle, with the daemon config's ``detector`` settings
+    (``graph``: this bundle key instead of the config's choice)."""
     from edge.detector import Detector
 
     d = cfg.detector
     return Detector(bundle_root, target=d.target, providers=d.providers, threads=d.threads, spinning=False,
                     allow_fallback=d.allow_fallback, backend=d.backend, thresholds=cfg.thresholds or None,
-                    iou=d.iou, max_det=d.max_det, graph=d.graph, size=size, verify=False)
+                    iou=d.iou, max_det=d.max_det, graph=graph or d.graph, size=size, verify=False)
 
 
 def rung_order(bundle, pinned: str | None = None) -> list[tuple[tuple[int, int], float | None]]:
@@ -94,6 +102,90 @@ def nv12_conversion_ms(width: int, height: int) -> float:
     return 1e3 * float(np.median(samples))
 
 
+class IntakeLoad:
+    """The intake's own work, run beside the start-up measurement: per camera a thread that scores a
+    frame of the camera's size and layout with the daemon's sharpness mode (``edge.sharpness.frame_stats``,
+    what :meth:`edge.intake.Intake.take` does with every arriving frame) at the camera's frame rate,
+    at the intake threads' priority (``threads.intake_nice``). A context manager; it adds what the
+    runtime itself will do per frame, not a driver's or a simulator's cost.
+
+    ``cameras``: ``(width, height, layout, rate_hz)`` per camera, layout ``bgr`` or ``gray`` (the Y plane
+    of an NV12 camera is what is scored). ``stats`` after exit: frames scored per camera and the
+    seconds the load ran."""
+
+    def __init__(self, cameras: list[tuple[int, int, str, float]], sharpness: str = "fast", nice: int = 10):
+        for w, h, layout, hz in cameras:
+            if not (w > 0 and h > 0 and hz > 0) or layout not in ("bgr", "gray"):
+                raise ValueError(f"intake load: bad camera (width {w}, height {h}, layout {layout!r}, rate {hz} Hz)")
+        self.cameras = list(cameras)
+        self.sharpness = sharpness
+        self.nice = int(nice)
+        self._stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self.scored = [0] * len(self.cameras)
+        self.seconds = 0.0
+        self._t0 = 0.0
+
+    def _pump(self, i: int, image: np.ndarray, layout: str, hz: float) -> None:
+        from edge.intake import lower_priority
+        from edge.sharpness import frame_stats
+
+        lower_priority(self.nice)
+        period = 1.0 / hz
+        due = time.monotonic() + period * i / max(1, len(self.cameras))  # the cameras' frames spread over a period
+        while not self._stop.is_set():
+            if self._stop.wait(max(0.0, due - time.monotonic())):
+                return
+            frame_stats(image, layout, self.sharpness)
+            self.scored[i] += 1
+            due += period
+            if due < time.monotonic() - period:  # fell behind (a slow machine): skip, as a camera's driver would drop
+                due = time.monotonic()
+
+    def __enter__(self) -> "IntakeLoad":
+        rng = np.random.default_rng(1)
+        for i, (w, h, layout, hz) in enumerate(self.cameras):
+            shape = (h, w, 3) if layout == "bgr" else (h, w)
+            small = rng.integers(0, 256, (max(h // 16, 2), max(w // 16, 2)) + shape[2:], dtype=np.uint8)
+            import cv2
+
+            image = np.ascontiguousarray(cv2.resize(small, (w, h)).reshape(shape))
+            t = threading.Thread(target=self._pump, args=(i, image, layout, float(hz)), name=f"intake-load:{i}", daemon=True)
+            self._threads.append(t)
+        self._t0 = time.monotonic()
+        for t in self._threads:
+            t.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        for t in self._threads:
+            t.join(timeout=5.0)
+        self.seconds = time.monotonic() - self._t0
+
+    def describe(self) -> dict:
+        return {"cameras": len(self.cameras), "sharpness": self.sharpness, "nice": self.nice,
+                "rate_hz": sorted({float(c[3]) for c in self.cameras}), "frames_scored": int(sum(self.scored)),
+                "seconds": round(self.seconds, 3)}
+
+
+def intake_load_for(rig, cameras: list[str], cfg, rates: dict[str, float] | None = None,
+                    formats: dict[str, str] | None = None) -> IntakeLoad | None:
+    """The :class:`IntakeLoad` of a daemon config (None when ``rate.intake_load`` is off): the rig's
+    camera sizes, each camera's nominal rate (``rates``, else ``rate.intake_load_hz``) and pixel
+    format (``formats``: nv12 and gray are scored as a Y plane)."""
+    rc = cfg.rate
+    if not rc.intake_load:
+        return None
+    cams = []
+    for name in cameras:
+        m = rig.cameras[name].model
+        fmt = (formats or {}).get(name, "bgr")
+        hz = (rates or {}).get(name) or rc.intake_load_hz
+        cams.append((int(m.width), int(m.height), "gray" if fmt in ("nv12", "gray", "mono8") else "bgr", float(hz)))
+    return IntakeLoad(cams, cfg.window.sharpness, cfg.threads.intake_nice)
+
+
 def measure_rung(det, frames, n: int, rate_cfg, mode: str, screen_runs: int = SCREEN_RUNS) -> PlanAnalysis:
     """The rung's plan analysis. A screen of a few runs first: a rung whose *median* latency
     already needs 25 % more than the budget cannot fit, and is not measured further."""
@@ -116,15 +208,34 @@ class RungChoice:
     detector: object
     analysis: PlanAnalysis
     ladder: dict
+    size: tuple[int, int] = (0, 0)
 
 
 def choose_rung(rungs, first_detector, make_detector: Callable, frames: list, rate_cfg, mode: str, *,
-                pinned: bool = False, echo=print) -> RungChoice:
+                pinned: bool = False, echo=print, load: IntakeLoad | None = None) -> RungChoice:
     """Measure rung by rung (``rungs`` from :func:`rung_order`; ``first_detector`` is the top
     rung's, already open; ``make_detector(size)`` opens another) and keep the first feasible one
     (module doc). The detectors of the other rungs tried are closed; the chosen one and
-    ``first_detector`` are the caller's. Raises :class:`InfeasiblePlan` in strict mode when none is."""
+    ``first_detector`` are the caller's. Raises :class:`InfeasiblePlan` in strict mode when none is.
+    ``load``: run the measurements under this :class:`IntakeLoad` (recorded in the ladder record)."""
     n = len(frames)  # one per camera
+    with load if load is not None else contextlib.nullcontext():
+        choice = _choose(rungs, first_detector, make_detector, frames, rate_cfg, mode, pinned, echo, n)
+    if load is not None:
+        choice.ladder["intake_load"] = load.describe()
+    if not choice.analysis.feasible and mode == "strict":
+        analysis, size = choice.analysis, choice.size
+        opts = "; ".join(analysis.advice)
+        exc = InfeasiblePlan(f"strict mode: the rate plan is infeasible on every rung of the bundle ({len(choice.ladder['rungs'])} tried; "
+                             f"closest {size[0]}x{size[1]}, {analysis.chosen}: "
+                             f"{1e3 * analysis.plan.busy_s:.1f} ms per period > budget {1e3 * analysis.plan.budget_s:.1f} ms); "
+                             f"options: {opts}")
+        exc.choice = choice
+        raise exc
+    return choice
+
+
+def _choose(rungs, first_detector, make_detector, frames, rate_cfg, mode, pinned, echo, n) -> RungChoice:
     tried = []
     chosen = None
     det = first_detector
@@ -171,13 +282,4 @@ def choose_rung(rungs, first_detector, make_detector: Callable, frames: list, ra
     if cost is not None and len(rungs) > 1:
         what += f", {cost:.2f} mAP50 points below the top rung" if cost > 0 else ", the top rung"
     echo(("chosen: " if analysis.feasible else "no rung fits; closest: ") + what)
-    choice = RungChoice(det, analysis, ladder)
-    if not analysis.feasible and mode == "strict":
-        opts = "; ".join(analysis.advice)
-        exc = InfeasiblePlan(f"strict mode: the rate plan is infeasible on every rung of the bundle ({len(tried)} tried; "
-                             f"closest {size[0]}x{size[1]}, {analysis.chosen}: "
-                             f"{1e3 * analysis.plan.busy_s:.1f} ms per period > budget {1e3 * analysis.plan.budget_s:.1f} ms); "
-                             f"options: {opts}")
-        exc.choice = choice
-        raise exc
-    return choice
+    return RungChoice(det, analysis, ladder, size)

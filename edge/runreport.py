@@ -242,9 +242,7 @@ def run_summary(d, cpu: dict, flushed, stuck: list[str]) -> dict:
                        **({"solver_calls": solver.calls, "solver_fallbacks": solver.fallbacks} if solver else {})},
         "comms": dict(p.f4.stats),
         "role": d.role,
-        "split": None if d.sender is None else {"endpoint": d.cfg.split.endpoint,
-                                                                   "observations_sent": d.sender.stats["sent"],
-                                                                   "observations_dropped": d.sender.stats["dropped"]},
+        "split": None if d.sender is None else d.sender.summary(),
         "reports": {"committed_this_run": c.reports, "outbox": outbox_counts,
                     "outbox_path": str(d.outbox_path), "forwarder_flushed": flushed,
                     "forwarder": dict(d.forwarder.stats) if d.forwarder else None,
@@ -258,11 +256,26 @@ def run_summary(d, cpu: dict, flushed, stuck: list[str]) -> dict:
         "scheduler": {k: v for k, v in sched.items() if k != "cameras"},
         "detector": d.detector.describe(),
         "ladder": d.ladder,
+        "step_down": _step_down(d),
         "sources": src,
         "streams": streams,
         "errors": d.errors.snapshot(),
         "stuck_streams": stuck,
     }
+
+
+def _step_down(d) -> dict | None:
+    """The governor's record (edge.governor), with each step's graph and its val mAP50."""
+    gov = getattr(d, "governor", None)
+    if gov is None:
+        return None
+    out = gov.to_dict()
+    for st in out["steps"]:
+        det = d.fallbacks.get(st["to"])
+        acc = None if det is None else det.graph.accuracy
+        st["graph"] = None if det is None else det.graph_key
+        st["map50"] = None if acc is None else round(acc.map50, 4)
+    return out
 
 
 def format_summary(s: dict) -> str:
@@ -276,6 +289,10 @@ def format_summary(s: dict) -> str:
         lines.append(f"rung {lad['chosen']}: graph {lad['graph']}" + (f", val mAP50 {lad['map50']:.4f}" if lad.get("map50") is not None else "")
                      + (f" ({cost:.2f} points below the top rung)" if cost else "")
                      + f"; {len(lad['rungs'])} rung(s) tried" + (" (pinned)" if lad.get("pinned") else ""))
+    for st in (s.get("step_down") or {}).get("steps", []):
+        lines.append(f"stepped down at t={st['t_s']:.1f} s from rung {st['from']} to {st['to']} ({st['graph']}"
+                     + (f", val mAP50 {st['map50']:.4f}" if st.get("map50") is not None else "")
+                     + f"): run p95 {st['p95_ms']:.1f} ms > allowed {st['allowed_ms']:.1f} ms")
     if det.get("selection"):
         lines.append(f"detector: {det['selection'].get('chosen')} ({det.get('form')}): {det['selection'].get('reason')}; "
                      f"CPU {det['selection'].get('host')}")

@@ -42,7 +42,8 @@ def run(args) -> int:
     from edge.commands.run import load
     from edge.config import resolve_path
     from edge.bundle import load_bundle
-    from edge.rateplan import InfeasiblePlan, choose_rung, make_detector, nv12_conversion_ms, rung_order, sample_frames
+    from edge.rateplan import (InfeasiblePlan, choose_rung, intake_load_for, make_detector, nv12_conversion_ms, rung_order,
+                               sample_frames)
 
     cfg, cdir, cpath = load(args)
     rig = load_rig(resolve_path(cfg.rig, cdir))
@@ -74,7 +75,9 @@ def run(args) -> int:
     try:
         try:
             choice = choose_rung(rungs, first, lambda size: make_detector(cfg, b.root, size), sample_frames(rig, names, len(names)),
-                                 rate_cfg, mode, pinned=cfg.detector.graph is not None, echo=lines.append)
+                                 rate_cfg, mode, pinned=cfg.detector.graph is not None, echo=lines.append,
+                                 load=intake_load_for(rig, names, cfg, formats={n: next(iter(formats)) for n in names}
+                                                      if len(formats) == 1 else None))
         except InfeasiblePlan as exc:
             choice = exc.choice
         analysis, detector = choice.analysis, choice.detector

@@ -48,12 +48,8 @@ def _const(rows: int, boxes) -> np.ndarray:
     return c
 
 
-def fixture_bundle(dirpath: Path, boxes=None, conv_channels: int = 16, name: str = "bundle") -> Path:
-    """A bundle whose graph returns ``boxes`` [(cx, cy, w, h, obj, cls)] in input pixels for any image."""
-    root = Path(dirpath) / name
-    root.mkdir(parents=True, exist_ok=True)
-    rows = expected_anchor_count(W, H, STRIDES, ANCHORS)
-    boxes = boxes if boxes is not None else [(160, 96, 40, 40, 0.9, 3), (60, 120, 30, 50, 0.8, 0)]
+def _fixture_graph(path: Path, width: int, height: int, boxes, conv_channels: int) -> None:
+    rows = expected_anchor_count(width, height, STRIDES, ANCHORS)
     const = _const(rows, boxes)
     rng = np.random.default_rng(0)
     inits = [
@@ -71,22 +67,41 @@ def fixture_bundle(dirpath: Path, boxes=None, conv_channels: int = 16, name: str
         helper.make_node("Mul", ["m", "eps"], ["tiny"]),
         helper.make_node("Add", ["C", "tiny"], ["output"]),
     ]
-    inp = helper.make_tensor_value_info("images", TensorProto.FLOAT, [1, 3, H, W])
+    inp = helper.make_tensor_value_info("images", TensorProto.FLOAT, [1, 3, height, width])
     out = helper.make_tensor_value_info("output", TensorProto.FLOAT, [1, rows, 5 + len(NAMES)])
     model = helper.make_model(helper.make_graph(nodes, "fixture", [inp], [out], inits),
                               opset_imports=[helper.make_opsetid("", 17)])
     model.ir_version = 8
     onnx.checker.check_model(model, full_check=True)
-    onnx.save(model, root / "fp32.onnx")
-    entry = {**file_entry(root, "fp32.onnx"), "target": "reference", "precision": "fp32", "input_format": "float32_nchw",
-             "channels": "rgb", "batch": 1}
+    onnx.save(model, path)
+
+
+def fixture_bundle(dirpath: Path, boxes=None, conv_channels: int = 16, name: str = "bundle",
+                   ladder: tuple = ()) -> Path:
+    """A bundle whose graph returns ``boxes`` [(cx, cy, w, h, obj, cls)] in input pixels for any image.
+    ``ladder``: smaller rungs ``(width, height)``, each a graph ``fp32_WxH`` with the boxes scaled to
+    it (val mAP50 recorded: 0.5 at the top, 0.01 less per rung down)."""
+    root = Path(dirpath) / name
+    root.mkdir(parents=True, exist_ok=True)
+    boxes = boxes if boxes is not None else [(160, 96, 40, 40, 0.9, 3), (60, 120, 30, 50, 0.8, 0)]
+    graphs = {}
+    for i, (w, h) in enumerate([(W, H), *ladder]):
+        scaled = [(cx * w / W, cy * h / H, bw * w / W, bh * h / H, obj, cls) for cx, cy, bw, bh, obj, cls in boxes]
+        fname = "fp32.onnx" if i == 0 else f"fp32_{w}x{h}.onnx"
+        _fixture_graph(root / fname, w, h, scaled, conv_channels)
+        entry = {**file_entry(root, fname), "target": "reference", "precision": "fp32", "input_format": "float32_nchw",
+                 "channels": "rgb", "batch": 1}
+        if ladder:
+            entry |= {"width": w, "height": h, "accuracy": {"split": "val", "images": 1, "map50": 0.5 - 0.01 * i,
+                                                            "map50_95": 0.25}}
+        graphs["fp32" if i == 0 else f"fp32_{w}x{h}"] = entry
     write_bundle_json(root, {
         "created_utc": "2024-01-01T00:00:00Z",
         "tool_version": "test",
         "model": {"cfg": "fixture", "nc": len(NAMES), "names": list(NAMES), "strides": STRIDES, "anchors_px": ANCHORS,
                   "act": "relu", "params": 0, "gmacs": 0.0},
         "input": {"width": W, "height": H},
-        "graphs": {"fp32": entry},
+        "graphs": graphs,
         "thresholds": {n: 0.25 for n in NAMES},
     })
     return root

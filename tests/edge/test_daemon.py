@@ -385,3 +385,33 @@ def test_sigterm_stops_gracefully_and_kill_9_loses_no_report(kit, tmp_path):
         headers = [json.loads(h) for (h,) in db.execute("select header from reports")]
     assert n2 >= n1 + 2 and all(h["schema"] == "earlap-report" for h in headers)
     assert len({(h["object_id"], h["version"]) for h in headers}) == n2  # two runs, distinct object ids
+
+
+def test_a_run_that_gets_slower_steps_down_the_ladder_and_says_so(kit, tmp_path):
+    """The wiring of edge.governor (its rule is tests/edge/test_governor.py): the lower rung is
+    opened at the plan, the detector is swapped on the inference thread, the summary says when and
+    to what. The allowed run time is set below any run after the plan, so every block is slow."""
+    d, rig, _, cache = kit
+    bundle = fixture_bundle(tmp_path, ladder=[(160, 96)], name="ladder")
+    cfg_path = make(kit, tmp_path, bundle=bundle, rate={"extra": {"enabled": False}, "step_down_window": 5,
+                                                        "step_down_strikes": 1})
+    cfg = load_config(cfg_path)
+    lines = []
+    dm = Daemon(cfg, cfg_path.parent, tmp_path / "out", duration_s=3.0, config_path=str(cfg_path), progress=False,
+                install_signals=False)
+    dm.open()
+    dm.plan(echo=lines.append)
+    assert dm.ladder["chosen"] == "320x192" and list(dm.fallbacks) == ["320x192", "160x96"]
+    assert any(line.startswith("step-down: ") and "160x96 (fp32_160x96)" in line for line in lines)
+    assert dm.ladder["intake_load"]["cameras"] == len(CAMS)  # the plan was measured under the intake's load
+    dm.governor.allowed_s = 1e-6
+    s = dm.run()
+    sd = s["step_down"]
+    assert sd["running"] == "160x96" and len(sd["steps"]) == 1  # and from the lowest rung, nowhere to go
+    st = sd["steps"][0]
+    assert (st["from"], st["to"], st["graph"], st["map50"]) == ("320x192", "160x96", "fp32_160x96", 0.49)
+    assert st["run"] == 5 and st["p95_ms"] > st["allowed_ms"]
+    assert s["detector"]["graph_key"] == "fp32_160x96"  # the detector that ran at the end
+    # the smaller graph's boxes are mapped back to the frame: the pipeline kept working after the swap
+    assert s["stages"]["f1_detections"] == 2 * s["stages"]["frames_inferred"] and s["errors"] == {}
+    assert "stepped down at t=" in format_summary(s)
