@@ -140,10 +140,21 @@ class LoggingSection(_Model):
 
 
 class SplitSection(_Model):
-    """The robot on two computers (``edge run --role detector`` / ``--role mapper``, edge.obswire)."""
+    """The robot on two computers (``edge run --role detector`` / ``--role mapper``, edge.obswire
+    over ZeroMQ, edge.obsros2 over ROS 2)."""
 
-    endpoint: str = Field("tcp://127.0.0.1:5600", description="the mapper binds it, the detector connects to it")
-    hwm: int = Field(10000, ge=1, description="observations queued on the detector while the mapper is away")
+    transport: Literal["zmq", "ros2"] = Field(
+        "zmq", description="what carries the observations: zmq (PUSH/PULL on endpoint) or ros2 (a topic; the [ros2] extra)")
+    endpoint: str = Field("tcp://127.0.0.1:5600", description="zmq: the mapper binds it, the detector connects to it")
+    hwm: int = Field(10000, ge=1, description="zmq: observations queued on the detector while the mapper is away")
+    topic: str = Field("/earlap/observations", min_length=1, description="ros2: the observations' topic "
+                                                                        "(sensor_msgs/CompressedImage, edge.obsros2)")
+    depth: int = Field(1000, ge=1, le=100000, description="ros2: QoS keep-last depth (reliable, transient local): the "
+                                                          "observations kept for a mapper that is behind or not there yet")
+    domain_id: int | None = Field(None, ge=0, le=232, description="ros2: ROS domain; null: ROS_DOMAIN_ID (or 0)")
+    namespace: str = Field("", description="ros2: the nodes' namespace (a relative topic resolves in it)")
+    end_timeout_s: float = Field(10.0, ge=0, description="the detector's stop: how long it waits for the mapper to "
+                                                         "take what is queued and the end message")
     commit_interval_s: float = Field(0.5, gt=0, description="the mapper commits f4's reports this often")
 
 

@@ -202,8 +202,9 @@ class Ros2Outputs:
         except Exception as exc:  # an invalid topic name
             self.ros.close()
             from earlap.errors import UserError
+            from edge.sources.ros2msg import error_line
 
-            raise UserError(f"{where}: cannot create a publisher: {exc}; fix the topic names") from None
+            raise UserError(f"{where}: cannot create a publisher: {error_line(exc)}; fix the topic names") from None
         self.stats = {"published": {k: 0 for k in self._pub}, "failed": {k: 0 for k in self._pub}}
 
     def _failed(self, what: str, exc: Exception) -> None:

@@ -8,9 +8,10 @@ measured and printed; strict mode refuses an infeasible plan (exit 2). At the en
 ``DIR/summary.json`` and a digest on stdout. SIGINT / SIGTERM stop gracefully (outbox flushed).
 
 ``--role detector`` runs the cameras, the detector, f1, f2, the pose and the LiDAR range and sends
-each observation (with the crop f4 may attach) to ``split.endpoint``; ``--role mapper`` receives
-them there and runs f3, f4, the outbox and the forwarder, until the detector's end message
-(the paper's two computers; ``--role all``, the default, is one process).
+each observation (with the crop f4 may attach) over ``split.transport``: ZeroMQ to
+``split.endpoint`` (zmq, the default) or the ROS 2 topic ``split.topic`` (ros2, the ``[ros2]``
+extra); ``--role mapper`` receives them and runs f3, f4, the outbox and the forwarder, until the
+detector's end message (the paper's two computers; ``--role all``, the default, is one process).
 """
 
 from __future__ import annotations
@@ -24,8 +25,8 @@ from pathlib import Path
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", metavar="YAML", help="daemon.yaml (default: the synthetic demo, edge/config/demo.yaml)")
     p.add_argument("--role", choices=["all", "detector", "mapper"], default="all",
-                   help="all (one process, default), detector (up to the observations, sent to split.endpoint) or "
-                        "mapper (f3, f4, outbox and link, from split.endpoint)")
+                   help="all (one process, default), detector (up to the observations, sent over split.transport: "
+                        "zmq to split.endpoint or ros2 on split.topic) or mapper (f3, f4, outbox and link, from them)")
     p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: until SIGINT/SIGTERM)")
     p.add_argument("--out", metavar="DIR", help="outbox, logs and summary.json (default: ./edge-out/<time>)")
     p.add_argument("--mode", choices=["strict", "best-effort"], help="override the config's mode")
@@ -69,6 +70,10 @@ def run(args) -> int:
 
     cfg, cdir, cpath = load(args)
     out = Path(args.out).expanduser() if args.out else default_out()
+    if args.role != "all" and cfg.split.transport == "ros2":  # before the sources open: what to install, in one line
+        from edge.sources.ros2msg import import_rclpy
+
+        import_rclpy("split.transport ros2")
     if args.role == "mapper":
         import json
 

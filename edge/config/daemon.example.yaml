@@ -215,8 +215,14 @@ status:
   interval_s: 1.0
 
 split:                          # the robot on two computers: edge run --role detector | mapper (docs/pipeline.md)
-  endpoint: tcp://127.0.0.1:5600  # the mapper binds it, the detector connects (tcp://MAPPER_HOST:5600)
-  hwm: 10000                    # observations queued on the detector while the mapper is away
+  transport: zmq                # zmq | ros2 (a topic; needs the [ros2] extra)
+  endpoint: tcp://127.0.0.1:5600  # zmq: the mapper binds it, the detector connects (tcp://MAPPER_HOST:5600)
+  hwm: 10000                    # zmq: observations queued on the detector while the mapper is away
+  topic: /earlap/observations   # ros2: sensor_msgs/CompressedImage, header JSON in format, the crop in data
+  depth: 1000                   # ros2: QoS keep-last depth (reliable, transient local): kept for a late or slow mapper
+  domain_id: null               # ros2: null: ROS_DOMAIN_ID (or 0)
+  namespace: ""                 # ros2: the nodes' namespace
+  end_timeout_s: 10.0           # the detector's stop waits this long for the mapper to take the rest and the end message
   commit_interval_s: 0.5        # the mapper commits f4's reports this often
 
 ros2_outputs:                   # results on ROS 2 topics (needs the [ros2] extra; docs/sources.md); topic null: off

@@ -29,8 +29,8 @@ QOS_KINDS = ("sensor_data", "reliable")
 #: Image encodings the source takes: the bag source's, plus nv12
 ENCODINGS = tuple(sorted(set(BAG_ENCODINGS) | {"nv12"}))
 
-__all__ = ["INSTALL_HINT", "QOS_KINDS", "ENCODINGS", "RosNode", "camera_info_mismatch", "cloud_points", "frame_from_image",
-           "import_rclpy", "qos_profile", "stamp_of", "stamp_to_msg"]
+__all__ = ["INSTALL_HINT", "QOS_KINDS", "ENCODINGS", "RosNode", "camera_info_mismatch", "cloud_points", "error_line",
+           "frame_from_image", "import_rclpy", "qos_profile", "stamp_of", "stamp_to_msg"]
 
 
 # ---------------------------------------------------------------------------------------------- rclpy
@@ -95,7 +95,12 @@ class RosNode:
         return list(self.node.get_publishers_info_by_topic(topic))
 
     def resolve(self, topic: str) -> str:
-        return self.node.resolve_topic_name(topic)
+        """The fully qualified name of ``topic``; UserError (one line) for a name ROS 2 refuses."""
+        try:
+            return self.node.resolve_topic_name(topic)
+        except Exception as exc:  # rcl's RCLError / InvalidTopicNameException
+            raise UserError(f"{self.where}: topic {topic!r} is not a valid ROS 2 topic name ({error_line(exc)}); "
+                            "use letters, digits, _ and / (e.g. /front/color/image_raw)") from None
 
     def graph(self) -> dict[str, list[str]]:
         return {n: list(t) for n, t in self.node.get_topic_names_and_types()}
@@ -122,6 +127,13 @@ class RosNode:
         except Exception:
             pass
         self.context.try_shutdown()
+
+
+def error_line(exc: Exception) -> str:
+    """rclpy's exception text on one line: its first line, without rcl's source location (an
+    invalid name comes with the name and a caret under the bad character on the lines below)."""
+    line = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+    return line.split(", at /")[0].rstrip(":").removeprefix("failed to resolve name: ")
 
 
 # ---------------------------------------------------------------------------------------------- conversions

@@ -335,6 +335,15 @@ def test_without_rclpy_one_line_naming_the_extra(world, tmp_path):
     assert r.returncode == 2, (r.stdout, r.stderr)
     lines = [ln for ln in r.stderr.splitlines() if "rclpy" in ln]
     assert len(lines) == 1 and "pip install 'earlap-edge[ros2]'" in lines[0] and "sources[0]" in lines[0], r.stderr
+    # the two computers over ROS 2 (split.transport ros2): the mapper says it before it starts anything
+    (tmp_path / "split").mkdir()
+    cfg2 = daemon_config(tmp_path / "split", world["rig_path"], bundle, tmp_path / "cache",
+                         split={"transport": "ros2", "domain_id": DOMAIN})
+    code = block + f"sys.exit(main(['run', '--role', 'mapper', '--config', {str(cfg2)!r}, '--out', {str(tmp_path / 'm')!r}]))"
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=180)
+    assert r.returncode == 2, (r.stdout, r.stderr)
+    lines = [ln for ln in r.stderr.splitlines() if "rclpy" in ln]
+    assert len(lines) == 1 and "pip install 'earlap-edge[ros2]'" in lines[0] and "split.transport ros2" in lines[0], r.stderr
 
 
 def test_the_shipped_fastdds_profile_is_the_measured_one_and_fast_dds_loads_it():
