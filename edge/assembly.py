@@ -48,7 +48,8 @@ class Assembly:
         if self.sender is not None:
             self.sender.close(linger_s=0.0)
         for part in (self.metrics, self.detector, self.solver, *self.outputs,
-                     *(d for d in getattr(self, "fallbacks", {}).values() if d is not self.detector)):
+                     *(d for d in getattr(self, "fallbacks", {}).values() if d is not self.detector),
+                     getattr(self, "batch_detector", None)):
             if part is not None:
                 try:
                     part.close()
@@ -194,9 +195,10 @@ class Assembly:
         except OSError as exc:
             raise UserError(f"outbox {self.outbox_path}: cannot create its folder ({exc.strerror})") from None
 
-    def make_detector(self, size, graph: str | None = None):
-        """The detector of one rung of the bundle, with the config's settings (``graph``: that key)."""
-        return make_detector(self.cfg, self.bundle.root, size, graph)
+    def make_detector(self, size, graph: str | None = None, batch: int | None = None):
+        """The detector of one rung of the bundle, with the config's settings (``graph``: that key;
+        ``batch``: among the rung's graphs of that static batch)."""
+        return make_detector(self.cfg, self.bundle.root, size, graph, batch)
 
     def _adopt(self, det) -> None:
         """Use ``det``: its classes mapped onto the artifact catalogue, its thresholds t_l."""

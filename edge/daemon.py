@@ -44,7 +44,7 @@ from edge.config import DaemonConfig
 from edge.intake import Intake, lower_priority
 from edge.logutil import ErrorCounts
 from edge.metrics import CpuMeter, MetricsServer
-from edge.rateplan import InfeasiblePlan, choose_rung, intake_load_for, nv12_conversion_ms, sample_frames
+from edge.rateplan import InfeasiblePlan, batch_maker, choose_rung, intake_load_for, nv12_conversion_ms, sample_frames
 from edge.runreport import run_summary, snapshot, status_line
 from edge.feasibility import PlanAnalysis
 from edge.scheduler import MonotonicClock, Scheduler
@@ -101,6 +101,7 @@ class Daemon(Assembly):
         self.rate_cfg = cfg.rate
         self.ladder: dict | None = None
         self.governor = None  # edge.governor.RungGovernor when lower rungs are open to step down to
+        self.batch_detector = None  # the rung's batch-N graph, when the batch plan runs on one
         self.fallbacks: dict[str, object] = {}  # rung name -> its detector (the chosen one included)
         self._governor_warned = False
         # the run's own state
@@ -134,12 +135,15 @@ class Daemon(Assembly):
         try:
             choice = choose_rung(self.rungs, self.detector, self.make_detector,
                                  sample_frames(self.rig, self.cameras, len(self.cameras)), self.rate_cfg, self.mode,
-                                 pinned=self.cfg.detector.graph is not None, echo=echo, load=load)
+                                 pinned=self.cfg.detector.graph is not None, echo=echo, load=load,
+                                 make_batch_detector=batch_maker(self.cfg, self.bundle))
         except InfeasiblePlan as exc:  # the closest rung is kept (and released by close())
             self._adopt(exc.choice.detector)
+            self.batch_detector = exc.choice.batch_detector
             self.analysis, self.ladder = exc.choice.analysis, exc.choice.ladder
             raise
         self._adopt(choice.detector)
+        self.batch_detector = choice.batch_detector
         self.analysis, self.ladder = choice.analysis, choice.ladder
         self._open_fallbacks(choice.size, echo)
         return self.analysis
@@ -149,7 +153,8 @@ class Daemon(Assembly):
         graph would take the inference's cores), for :class:`edge.governor.RungGovernor`."""
         rc, a = self.cfg.rate, self.analysis
         lower = [s for s, _ in self.rungs if s[0] * s[1] < size[0] * size[1]]
-        if not (rc.step_down and a.feasible and lower) or self.cfg.detector.graph is not None:
+        if not (rc.step_down and a.feasible and lower) or self.cfg.detector.graph is not None \
+                or self.batch_detector is not None:  # a batch-N graph's plan: not stepped (docs/daemon.md)
             return
         from edge.governor import RungGovernor
 
@@ -199,9 +204,13 @@ class Daemon(Assembly):
                 bgr = None
             frames.append(Frame(c, bgr, float(cf.stamp), int(cf.seq), float(wf.sharpness), float(wf.brightness)))
         t1 = time.thread_time()
-        res = self.detector.detect(frames, skip_bad=True)
+        bd = self.batch_detector
+        # the batch plan's runs on the batch graph (fewer frames when a camera stalls: padded, the
+        # cost the plan measured); an extra slot's single frame on the batch-1 graph
+        det = bd if bd is not None and len(frames) > 1 else self.detector
+        res = det.detect(frames, skip_bad=True)
         t2 = time.thread_time()
-        tm = self.detector.last_timing
+        tm = det.last_timing
         pre, post = tm.get("pre_cpu_ms", 0.0) / 1e3, tm.get("post_cpu_ms", 0.0) / 1e3
         cpu.add("convert", t1 - t0)
         cpu.add("detector.pre", pre)
@@ -432,8 +441,8 @@ class Daemon(Assembly):
                     except Exception:
                         pass
         self.detector.close()
-        for det in self.fallbacks.values():
-            if det is not self.detector:
+        for det in [*self.fallbacks.values(), self.batch_detector]:
+            if det is not None and det is not self.detector:
                 det.close()
         if self.solver is not None:
             self.solver.close()

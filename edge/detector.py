@@ -20,7 +20,9 @@ Targets: ``cpu`` (the fastest graph of the rung that is right for this CPU; CPU 
 TensorRT EP, CUDA EP for the rest), ``cuda`` (the fp32 graph on the CUDA EP). ``providers``
 overrides the execution providers; ``backend="tensorrt"`` runs a native TensorRT engine instead.
 ``graph="KEY"`` pins one graph of the bundle; ``size=(W, H)`` picks a rung of a ladder bundle
-(default: the bundle's main input size). What was chosen and why is logged and kept in
+(default: the bundle's main input size); ``batch=N`` chooses among the rung's graphs of static
+batch N (``edge-export build --graph-batch N``; default: the rung's smallest batch, 1 in a bundle
+that has batch-1 graphs). What was chosen and why is logged and kept in
 ``selection`` (the daemon's summary).
 
 A Detector is not thread-safe: one per inference thread.
@@ -117,6 +119,7 @@ class Detector:
         size: tuple[int, int] | None = None,
         isa=None,
         selection_runs: int = 9,
+        batch: int | None = None,
     ):
         if target not in TARGETS:
             raise UserError(f"unknown detector target {target!r}; use one of {', '.join(TARGETS)}")
@@ -125,8 +128,10 @@ class Detector:
         self.target = target
         self.isa = frozenset(isa) if isa is not None else host_isa()
         info = self.bundle.info
+        if batch is not None and int(batch) < 1:
+            raise UserError(f"detector batch must be >= 1, got {batch}")
         keys, self.selection = choose_graphs(self.bundle, target, size=size, graph=graph, backend=backend,
-                                             providers=providers, isa=self.isa)
+                                             providers=providers, isa=self.isa, batch=None if batch is None else int(batch))
 
         if backend not in ("ort", "tensorrt"):
             raise UserError(f"unknown detector backend {backend!r}; use 'ort' (onnxruntime) or 'tensorrt' (native engine)")

@@ -101,10 +101,11 @@ def check_graph_io(runner: Runner, graph: GraphEntry, bundle: Bundle, where: str
     return in_shape, out_shape
 
 
-def cpu_candidates(bundle: Bundle, size: tuple[int, int], isa) -> tuple[list[str], list[dict]]:
-    """The keys of the graphs at ``size`` that the ``cpu`` target may run on a host with ``isa``
-    (fp32 reference first), and a record per graph (``key, form, precision, map50, status``)."""
-    graphs = bundle.graphs_at(size)
+def cpu_candidates(bundle: Bundle, size: tuple[int, int], isa, batch: int = 1) -> tuple[list[str], list[dict]]:
+    """The keys of the graphs at ``size`` of static batch ``batch`` that the ``cpu`` target may run
+    on a host with ``isa`` (fp32 reference first), and a record per graph (``key, form, precision,
+    map50, status``)."""
+    graphs = {k: g for k, g in bundle.graphs_at(size).items() if g.batch == batch}
     ref = next((g for g in graphs.values() if g.target == "reference"), None)
     ref_map = ref.accuracy.map50 if ref is not None and ref.accuracy is not None else None
     max_drop = bundle.info.selection.max_drop_points
@@ -129,21 +130,27 @@ def cpu_candidates(bundle: Bundle, size: tuple[int, int], isa) -> tuple[list[str
     return keys, rows
 
 
-def graph_for_target(bundle: Bundle, size, target: str) -> GraphEntry:
-    """The rung's graph for ``target`` (its own, else for ``cpu`` the fp32 reference)."""
+def graph_for_target(bundle: Bundle, size, target: str, batch: int = 1) -> GraphEntry:
+    """The rung's graph of static batch ``batch`` for ``target`` (its own, else for ``cpu`` the fp32 reference)."""
     graphs = bundle.graphs_at(size)
     for want in (target, "reference") if target == "cpu" else (target,):
         for g in graphs.values():
-            if g.target == want:
+            if g.target == want and g.batch == batch:
                 return g
     raise UserError(
-        f"bundle {bundle.root} has no graph for target {target!r} at {size[0]}x{size[1]} "
-        f"(it has: {', '.join(graphs)}); rebuild it with edge-export build --targets ..."
+        f"bundle {bundle.root} has no graph for target {target!r} of batch {batch} at {size[0]}x{size[1]} "
+        f"(it has: {', '.join(f'{k} (batch {g.batch})' for k, g in graphs.items())}); rebuild it with edge-export build "
+        + ("--graph-batch ..." if batch > 1 else "--targets ...")
     )
 
 
+def batches_at(bundle: Bundle, size) -> list[int]:
+    """The static batch sizes of the graphs at ``size``."""
+    return sorted({g.batch for g in bundle.graphs_at(size).values()})
+
+
 def choose_graphs(bundle: Bundle, target: str, *, size: tuple[int, int] | None, graph: str | None, backend: str,
-                  providers: Sequence | None, isa) -> tuple[list[str], dict]:
+                  providers: Sequence | None, isa, batch: int | None = None) -> tuple[list[str], dict]:
     """The keys of the graphs of ``bundle`` that may serve ``target`` (one, or the cpu candidates to
     time) and the ``selection`` record begun for them; see the module docstring."""
     graph_target = TARGETS[target][0]
@@ -156,6 +163,8 @@ def choose_graphs(bundle: Bundle, target: str, *, size: tuple[int, int] | None, 
                             f"(its sizes: {', '.join(f'{w}x{h}' for w, h in rungs)})")
     main = (info.input.width, info.input.height)
     size = size or (main if main in rungs else rungs[0])
+    if batch is None:  # the rung's smallest static batch (1, unless the bundle has only batch-N graphs there)
+        batch = batches_at(bundle, size)[0]
     selection: dict = {"host_isa": sorted(isa), "host": describe_isa(isa)}
     if graph is not None:
         if graph not in info.graphs:
@@ -168,17 +177,17 @@ def choose_graphs(bundle: Bundle, target: str, *, size: tuple[int, int] | None, 
             log.warning("detector: pinned graph %s (%s) is not labelled for this CPU (%s; labelled for %s): "
                         "it may compute something else here", graph, g.form, describe_isa(isa), ", ".join(g.isa))
     elif target == "cpu" and backend == "ort" and providers is None:
-        keys, rows = cpu_candidates(bundle, size, isa)
+        keys, rows = cpu_candidates(bundle, size, isa, batch)
         selection["candidates"] = rows
         if not keys:  # nothing labelled for this CPU: the old rule (the cpu graph, else the reference)
-            keys = [bundle.key_of(graph_for_target(bundle, size, "cpu"))]
+            keys = [bundle.key_of(graph_for_target(bundle, size, "cpu", batch))]
             selection["reason"] = "no graph of the bundle is labelled for this CPU"
         elif len(keys) == 1:
             selection["reason"] = "the only graph of its rung that is right for this CPU"
     else:
-        if target == "cuda" and not any(g.target == "reference" for g in bundle.graphs_at(size).values()):
+        if target == "cuda" and not any(g.target == "reference" and g.batch == batch for g in bundle.graphs_at(size).values()):
             graph_target = "cpu"
-        keys = [bundle.key_of(graph_for_target(bundle, size, graph_target))]
+        keys = [bundle.key_of(graph_for_target(bundle, size, graph_target, batch))]
     return keys, selection
 
 

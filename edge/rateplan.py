@@ -27,7 +27,7 @@ import numpy as np
 from earlap.errors import UserError
 from edge.feasibility import PlanAnalysis, analyze, measure_latency
 
-__all__ = ["InfeasiblePlan", "IntakeLoad", "RungChoice", "choose_rung", "make_detector", "measure_rung", "nv12_conversion_ms", "rung_order",
+__all__ = ["InfeasiblePlan", "IntakeLoad", "RungChoice", "batch_maker", "choose_rung", "make_detector", "measure_rung", "nv12_conversion_ms", "rung_order",
            "sample_frames"]
 
 SCREEN_RUNS = 5
@@ -40,15 +40,29 @@ class InfeasiblePlan(UserError):
     choice: "RungChoice | None" = None
 
 
-def make_detector(cfg, bundle_root, size, graph: str | None = None):
+def make_detector(cfg, bundle_root, size, graph: str | None = None, batch: int | None = None):
     """The detector of one rung of the bundle, with the daemon config's ``detector`` settings
-    (``graph``: this bundle key instead of the config's choice)."""
+    (``graph``: this bundle key instead of the config's choice; ``batch``: among the rung's graphs
+    of that static batch)."""
     from edge.detector import Detector
 
     d = cfg.detector
     return Detector(bundle_root, target=d.target, providers=d.providers, threads=d.threads, spinning=False,
                     allow_fallback=d.allow_fallback, backend=d.backend, thresholds=cfg.thresholds or None,
-                    iou=d.iou, max_det=d.max_det, graph=graph or d.graph, size=size, verify=False)
+                    iou=d.iou, max_det=d.max_det, graph=graph or d.graph, size=size, verify=False, batch=batch)
+
+
+def batch_maker(cfg, bundle) -> Callable:
+    """``make(size, n)``: the detector of the rung's batch-``n`` graphs when the bundle has them
+    (``edge-export build --graph-batch n``), else None (the batch plan is then n batch-1 runs)."""
+    from edge.graphselect import batches_at
+
+    def make(size, n):
+        if n < 2 or cfg.detector.graph is not None or n not in batches_at(bundle, size):
+            return None
+        return make_detector(cfg, bundle.root, size, batch=n)
+
+    return make
 
 
 def rung_order(bundle, pinned: str | None = None) -> list[tuple[tuple[int, int], float | None]]:
@@ -186,18 +200,26 @@ def intake_load_for(rig, cameras: list[str], cfg, rates: dict[str, float] | None
     return IntakeLoad(cams, cfg.window.sharpness, cfg.threads.intake_nice)
 
 
-def measure_rung(det, frames, n: int, rate_cfg, mode: str, screen_runs: int = SCREEN_RUNS) -> PlanAnalysis:
+def measure_rung(det, frames, n: int, rate_cfg, mode: str, screen_runs: int = SCREEN_RUNS,
+                 batch_det=None) -> PlanAnalysis:
     """The rung's plan analysis. A screen of a few runs first: a rung whose *median* latency
-    already needs 25 % more than the budget cannot fit, and is not measured further."""
-    sizes = sorted({1, n})
-    detect = lambda fs: det.detect(fs)  # noqa: E731
-    quick = analyze(measure_latency(detect, frames, sizes, warmup=rate_cfg.warmup_runs,
-                                    runs=min(screen_runs, rate_cfg.measure_runs)), n, rate_cfg, mode, (det.width, det.height))
+    already needs 25 % more than the budget cannot fit, and is not measured further. The batch
+    plan is measured on ``batch_det`` (a detector of the rung's batch-``n`` graph) when given, else
+    as ``n`` frames through ``det`` (its batch-1 graph run ``n`` times)."""
+
+    def latency(warmup, runs):
+        if batch_det is None or n == 1:
+            return measure_latency(det.detect, frames, sorted({1, n}), warmup=warmup, runs=runs)
+        out = measure_latency(det.detect, frames, [1], warmup=warmup, runs=runs)
+        out.update(measure_latency(batch_det.detect, frames, [n], warmup=warmup, runs=runs))
+        return out
+
+    quick = analyze(latency(rate_cfg.warmup_runs, min(screen_runs, rate_cfg.measure_runs)), n, rate_cfg, mode,
+                    (det.width, det.height))
     need = min(o.busy_s - o.runs_per_period * (o.latency.bound - o.latency.median) for o in quick.options.values())
     if rate_cfg.measure_runs <= screen_runs or need > 1.25 * quick.plan.budget_s:
         return quick
-    return analyze(measure_latency(detect, frames, sizes, warmup=0, runs=rate_cfg.measure_runs), n, rate_cfg, mode,
-                   (det.width, det.height))
+    return analyze(latency(0, rate_cfg.measure_runs), n, rate_cfg, mode, (det.width, det.height))
 
 
 @dataclass
@@ -209,18 +231,22 @@ class RungChoice:
     analysis: PlanAnalysis
     ladder: dict
     size: tuple[int, int] = (0, 0)
+    batch_detector: object | None = None  # the batch-N graph's, when the batch plan runs on one
 
 
 def choose_rung(rungs, first_detector, make_detector: Callable, frames: list, rate_cfg, mode: str, *,
-                pinned: bool = False, echo=print, load: IntakeLoad | None = None) -> RungChoice:
+                pinned: bool = False, echo=print, load: IntakeLoad | None = None,
+                make_batch_detector: Callable | None = None) -> RungChoice:
     """Measure rung by rung (``rungs`` from :func:`rung_order`; ``first_detector`` is the top
     rung's, already open; ``make_detector(size)`` opens another) and keep the first feasible one
     (module doc). The detectors of the other rungs tried are closed; the chosen one and
     ``first_detector`` are the caller's. Raises :class:`InfeasiblePlan` in strict mode when none is.
-    ``load``: run the measurements under this :class:`IntakeLoad` (recorded in the ladder record)."""
+    ``load``: run the measurements under this :class:`IntakeLoad` (recorded in the ladder record).
+    ``make_batch_detector(size, n)``: the rung's batch-``n`` detector or None (:func:`batch_maker`);
+    kept in the choice only when the batch plan is the one chosen."""
     n = len(frames)  # one per camera
     with load if load is not None else contextlib.nullcontext():
-        choice = _choose(rungs, first_detector, make_detector, frames, rate_cfg, mode, pinned, echo, n)
+        choice = _choose(rungs, first_detector, make_detector, frames, rate_cfg, mode, pinned, echo, n, make_batch_detector)
     if load is not None:
         choice.ladder["intake_load"] = load.describe()
     if not choice.analysis.feasible and mode == "strict":
@@ -235,51 +261,64 @@ def choose_rung(rungs, first_detector, make_detector: Callable, frames: list, ra
     return choice
 
 
-def _choose(rungs, first_detector, make_detector, frames, rate_cfg, mode, pinned, echo, n) -> RungChoice:
+def _choose(rungs, first_detector, make_detector, frames, rate_cfg, mode, pinned, echo, n, make_batch) -> RungChoice:
     tried = []
     chosen = None
-    det = first_detector
+    det = bdet = first_detector
     try:
         for i, (size, _) in enumerate(rungs):
+            bdet = None
             det = first_detector if i == 0 else make_detector(size)
-            opt = measure_rung(det, frames, n, rate_cfg, mode)
-            tried.append((size, det, opt))
+            bdet = make_batch(size, n) if make_batch is not None else None
+            opt = measure_rung(det, frames, n, rate_cfg, mode, batch_det=bdet)
+            tried.append((size, det, opt, bdet))
             acc = det.graph.accuracy
             echo(f"rung {size[0]}x{size[1]}: graph {det.graph_key} ({det.graph.form or det.graph.precision}"
-                 + (f", val mAP50 {acc.map50:.4f}" if acc else "") + f"); {det.selection.get('reason', '')}")
+                 + (f", val mAP50 {acc.map50:.4f}" if acc else "") + f"); {det.selection.get('reason', '')}"
+                 + (f"; batch plan on its batch-{bdet.batch} graph {bdet.graph_key}" if bdet is not None else ""))
             for line in opt.lines():
                 echo("  " + line)
             if opt.feasible:
                 chosen = tried[-1]
                 break
-    except BaseException:  # release every detector opened here, the one being measured too
-        opened = {id(d): d for _, d, _ in tried}
-        opened[id(det)] = det
+    except BaseException:  # release every detector opened here, the ones being measured too
+        opened = {id(d): d for t in tried for d in (t[1], t[3]) if d is not None}
+        for d in (det, bdet):
+            if d is not None:
+                opened[id(d)] = d
         for d in opened.values():
             if d is not first_detector:
                 d.close()
         raise
     if chosen is None:  # best effort: the rung closest to fitting
         chosen = max(tried, key=lambda t: t[2].plan.slack_s)
-    for _, d, _ in tried:
-        if d is not chosen[1] and d is not first_detector:
+    size, det, analysis, bdet = chosen
+    if bdet is not None and analysis.chosen != "batch":
+        bdet = None  # round robin runs the batch-1 graph: the batch graph is closed below
+    for _, d, _, b in tried:
+        if d is not det and d is not first_detector:
             d.close()
-    size, det, analysis = chosen
+        if b is not None and b is not bdet:
+            b.close()
     top = rungs[0][1]
     acc = det.graph.accuracy
     cost = None if top is None or acc is None else 100.0 * (top - acc.map50)
     ladder = {
         "rungs": [{"size": f"{s[0]}x{s[1]}", "graph": d.graph_key, "form": d.graph.form or d.graph.precision,
                    "map50": None if d.graph.accuracy is None else round(d.graph.accuracy.map50, 4),
-                   "feasible": o.feasible, "busy_ms": round(1e3 * o.plan.busy_s, 2), "budget_ms": round(1e3 * o.plan.budget_s, 2)}
-                  for s, d, o in tried],
+                   "feasible": o.feasible, "busy_ms": round(1e3 * o.plan.busy_s, 2), "budget_ms": round(1e3 * o.plan.budget_s, 2),
+                   "plan": o.chosen, "batch_graph": None if b is None else b.graph_key}
+                  for s, d, o, b in tried],
         "untried": [f"{s[0]}x{s[1]}" for s, _ in rungs[len(tried):]],
         "chosen": f"{size[0]}x{size[1]}", "graph": det.graph_key, "map50": None if acc is None else round(acc.map50, 4),
         "map50_cost_points": None if cost is None else round(cost, 2),
         "pinned": pinned,
+        "batch_graph": None if bdet is None else bdet.graph_key,
     }
     what = f"rung {size[0]}x{size[1]} ({det.graph_key}" + (f", val mAP50 {acc.map50:.4f}" if acc else "") + ")"
     if cost is not None and len(rungs) > 1:
         what += f", {cost:.2f} mAP50 points below the top rung" if cost > 0 else ", the top rung"
+    if bdet is not None:
+        what += f"; the batch plan runs its batch-{bdet.batch} graph {bdet.graph_key}"
     echo(("chosen: " if analysis.feasible else "no rung fits; closest: ") + what)
-    return RungChoice(det, analysis, ladder, size)
+    return RungChoice(det, analysis, ladder, size, bdet)

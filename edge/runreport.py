@@ -255,6 +255,7 @@ def run_summary(d, cpu: dict, flushed, stuck: list[str]) -> dict:
         "plan": d.analysis.to_dict(),
         "scheduler": {k: v for k, v in sched.items() if k != "cameras"},
         "detector": d.detector.describe(),
+        "batch_detector": d.batch_detector.describe() if getattr(d, "batch_detector", None) is not None else None,
         "ladder": d.ladder,
         "step_down": _step_down(d),
         "sources": src,

@@ -87,9 +87,13 @@ def test_the_runtime_imports_nothing_of_the_workstation(robot):
 
 def _config(robot, sources: list[dict]) -> Path:
     # camera only (no LiDAR source): range off, which also spares the fresh install numba's ~40 s
-    # first compile of the LiDAR kernels (measured here; the in-tree tests run them)
+    # first compile of the LiDAR kernels (measured here; the in-tree tests run them). One graph of
+    # the packaged bundle pinned (the fp32 one of its smallest rung in every ladder so far): the
+    # ladder's measurement of the large rungs is the in-tree tests' (tests/edge/test_daemon.py),
+    # here it would only cost the suite time
     cfg = {"version": 1, "robot_id": "r1", "rig": "pkg:calib/rigs/d455x5.yaml", "bundle": "pkg:edge/bundles/demo",
            "mode": "best-effort", "cameras": ["front"], "rate": {"hz": 5.0}, "sources": sources,
+           "detector": {"graph": "reference_640x384"},
            "filters": {"range": {"enabled": False}}, "metrics": {"enabled": False}, "transport": {"enabled": False}}
     p = robot["tmp"] / f"cfg-{len(list(robot['tmp'].glob('cfg-*.yaml')))}.yaml"
     p.write_text(json.dumps(cfg))  # JSON is YAML
@@ -109,7 +113,7 @@ def test_edge_plan_and_run_on_the_packaged_bundle_with_a_camera_folder(robot):
     front = s["cameras"]["front"]
     assert front["frames_received"] > 0 and front["inferences"] > 0 and front["frames_bad"] == 0
     assert s["stages"]["frames_inferred"] == front["inferences"] and s["ground_truth"] is None
-    assert s["detector"]["graph_key"] in json.loads((ROOT / "edge/bundles/demo/bundle.json").read_text())["graphs"]
+    assert s["detector"]["graph_key"] == "reference_640x384"  # pinned, and present in the packaged bundle
 
 
 def test_a_synthetic_source_without_the_simulator_is_one_line_naming_the_install(robot):

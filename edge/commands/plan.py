@@ -42,8 +42,8 @@ def run(args) -> int:
     from edge.commands.run import load
     from edge.config import resolve_path
     from edge.bundle import load_bundle
-    from edge.rateplan import (InfeasiblePlan, choose_rung, intake_load_for, make_detector, nv12_conversion_ms, rung_order,
-                               sample_frames)
+    from edge.rateplan import (InfeasiblePlan, batch_maker, choose_rung, intake_load_for, make_detector, nv12_conversion_ms,
+                               rung_order, sample_frames)
 
     cfg, cdir, cpath = load(args)
     rig = load_rig(resolve_path(cfg.rig, cdir))
@@ -77,15 +77,20 @@ def run(args) -> int:
             choice = choose_rung(rungs, first, lambda size: make_detector(cfg, b.root, size), sample_frames(rig, names, len(names)),
                                  rate_cfg, mode, pinned=cfg.detector.graph is not None, echo=lines.append,
                                  load=intake_load_for(rig, names, cfg, formats={n: next(iter(formats)) for n in names}
-                                                      if len(formats) == 1 else None))
+                                                      if len(formats) == 1 else None),
+                                 make_batch_detector=batch_maker(cfg, b))
         except InfeasiblePlan as exc:
             choice = exc.choice
         analysis, detector = choice.analysis, choice.detector
         described = detector.describe()
+        if choice.batch_detector is not None:
+            described["batch_graph"] = choice.batch_detector.describe()
     finally:
         first.close()
         if choice is not None and choice.detector is not first:
             choice.detector.close()
+        if choice is not None and choice.batch_detector is not None:
+            choice.batch_detector.close()
     if args.json:
         print(json.dumps({**analysis.to_dict(), "ladder": choice.ladder, "detector": described}, indent=1))
     else:

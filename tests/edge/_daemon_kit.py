@@ -48,13 +48,14 @@ def _const(rows: int, boxes) -> np.ndarray:
     return c
 
 
-def _fixture_graph(path: Path, width: int, height: int, boxes, conv_channels: int) -> None:
+def _fixture_graph(path: Path, width: int, height: int, boxes, conv_channels: int, batch: int = 1) -> None:
     rows = expected_anchor_count(width, height, STRIDES, ANCHORS)
     const = _const(rows, boxes)
     rng = np.random.default_rng(0)
     inits = [
         numpy_helper.from_array(const[None], "C"),
         numpy_helper.from_array(np.array(1e-12, np.float32), "eps"),
+        numpy_helper.from_array(np.array([-1, 1, 1], np.int64), "per_image"),
     ]
     nodes = []
     feat = "images"
@@ -62,13 +63,14 @@ def _fixture_graph(path: Path, width: int, height: int, boxes, conv_channels: in
         inits.append(numpy_helper.from_array(rng.normal(0, 0.1, (conv_channels, 3, 5, 5)).astype(np.float32), "Wc"))
         nodes.append(helper.make_node("Conv", ["images", "Wc"], ["feat"], pads=[2, 2, 2, 2]))
         feat = "feat"
-    nodes += [
-        helper.make_node("ReduceMean", [feat], ["m"], keepdims=0),
+    nodes += [  # per image a mean (N, 1, 1), so the output has the input's batch
+        helper.make_node("ReduceMean", [feat], ["m4"], axes=[1, 2, 3], keepdims=1),
+        helper.make_node("Reshape", ["m4", "per_image"], ["m"]),
         helper.make_node("Mul", ["m", "eps"], ["tiny"]),
         helper.make_node("Add", ["C", "tiny"], ["output"]),
     ]
-    inp = helper.make_tensor_value_info("images", TensorProto.FLOAT, [1, 3, height, width])
-    out = helper.make_tensor_value_info("output", TensorProto.FLOAT, [1, rows, 5 + len(NAMES)])
+    inp = helper.make_tensor_value_info("images", TensorProto.FLOAT, [batch, 3, height, width])
+    out = helper.make_tensor_value_info("output", TensorProto.FLOAT, [batch, rows, 5 + len(NAMES)])
     model = helper.make_model(helper.make_graph(nodes, "fixture", [inp], [out], inits),
                               opset_imports=[helper.make_opsetid("", 17)])
     model.ir_version = 8
@@ -77,24 +79,27 @@ def _fixture_graph(path: Path, width: int, height: int, boxes, conv_channels: in
 
 
 def fixture_bundle(dirpath: Path, boxes=None, conv_channels: int = 16, name: str = "bundle",
-                   ladder: tuple = ()) -> Path:
+                   ladder: tuple = (), batches: tuple = ()) -> Path:
     """A bundle whose graph returns ``boxes`` [(cx, cy, w, h, obj, cls)] in input pixels for any image.
     ``ladder``: smaller rungs ``(width, height)``, each a graph ``fp32_WxH`` with the boxes scaled to
-    it (val mAP50 recorded: 0.5 at the top, 0.01 less per rung down)."""
+    it (val mAP50 recorded: 0.5 at the top, 0.01 less per rung down). ``batches``: static batch
+    sizes > 1 of extra graphs at every rung (``fp32_b5``, ``fp32_WxH_b5``)."""
     root = Path(dirpath) / name
     root.mkdir(parents=True, exist_ok=True)
     boxes = boxes if boxes is not None else [(160, 96, 40, 40, 0.9, 3), (60, 120, 30, 50, 0.8, 0)]
     graphs = {}
     for i, (w, h) in enumerate([(W, H), *ladder]):
         scaled = [(cx * w / W, cy * h / H, bw * w / W, bh * h / H, obj, cls) for cx, cy, bw, bh, obj, cls in boxes]
-        fname = "fp32.onnx" if i == 0 else f"fp32_{w}x{h}.onnx"
-        _fixture_graph(root / fname, w, h, scaled, conv_channels)
-        entry = {**file_entry(root, fname), "target": "reference", "precision": "fp32", "input_format": "float32_nchw",
-                 "channels": "rgb", "batch": 1}
-        if ladder:
-            entry |= {"width": w, "height": h, "accuracy": {"split": "val", "images": 1, "map50": 0.5 - 0.01 * i,
-                                                            "map50_95": 0.25}}
-        graphs["fp32" if i == 0 else f"fp32_{w}x{h}"] = entry
+        for b in (1, *batches):
+            key = ("fp32" if i == 0 else f"fp32_{w}x{h}") + (f"_b{b}" if b > 1 else "")
+            fname = key + ".onnx"
+            _fixture_graph(root / fname, w, h, scaled, conv_channels, b)
+            entry = {**file_entry(root, fname), "target": "reference", "precision": "fp32", "input_format": "float32_nchw",
+                     "channels": "rgb", "batch": b}
+            if ladder or batches:
+                entry |= {"width": w, "height": h, "accuracy": {"split": "val", "images": 1, "map50": 0.5 - 0.01 * i,
+                                                                "map50_95": 0.25}}
+            graphs[key] = entry
     write_bundle_json(root, {
         "created_utc": "2024-01-01T00:00:00Z",
         "tool_version": "test",

@@ -415,3 +415,40 @@ def test_a_run_that_gets_slower_steps_down_the_ladder_and_says_so(kit, tmp_path)
     # the smaller graph's boxes are mapped back to the frame: the pipeline kept working after the swap
     assert s["stages"]["f1_detections"] == 2 * s["stages"]["frames_inferred"] and s["errors"] == {}
     assert "stepped down at t=" in format_summary(s)
+
+
+def test_the_batch_plan_runs_a_batch_graph_when_the_bundle_has_one(kit, tmp_path):
+    """edge-export build --graph-batch 5 graphs: the batch plan is measured on, and runs, the
+    batch-5 graph (one run per period); extra slots and round robin keep the batch-1 graph."""
+    bundle = fixture_bundle(tmp_path, batches=(5,), name="batched")
+    lines = []
+    cfg_path = make(kit, tmp_path, bundle=bundle, rate={"plan": "batch", "extra": {"enabled": False}})
+    cfg = load_config(cfg_path)
+    dm = Daemon(cfg, cfg_path.parent, tmp_path / "out", duration_s=3.0, config_path=str(cfg_path), progress=False,
+                install_signals=False)
+    dm.open()
+    dm.plan(echo=lines.append)
+    assert dm.analysis.chosen == "batch" and dm.batch_detector.batch == 5 and dm.detector.batch == 1
+    assert dm.ladder["batch_graph"] == "fp32_b5" and dm.ladder["rungs"][0]["batch_graph"] == "fp32_b5"
+    assert any("batch plan on its batch-5 graph fp32_b5" in line for line in lines)
+    assert dm.governor is None  # a batch graph's plan is not stepped down
+    s = dm.run()
+    assert s["batch_detector"]["graph_key"] == "fp32_b5" and s["detector"]["graph_key"] == "fp32"
+    st = s["stages"]
+    # one batch-5 run per period infers all five cameras: the same detections per frame as batch 1
+    assert st["frames_inferred"] > 0 and st["f1_detections"] == 2 * st["frames_inferred"]
+    assert all(m["inferences"] >= 1 for m in s["cameras"].values()) and s["errors"] == {}
+
+
+def test_round_robin_closes_the_batch_graph(kit, tmp_path):
+    bundle = fixture_bundle(tmp_path, batches=(5,), name="batched-rr")
+    cfg_path = make(kit, tmp_path, bundle=bundle, rate={"plan": "round_robin"})
+    dm = Daemon(load_config(cfg_path), cfg_path.parent, tmp_path / "out", duration_s=1.0, config_path=str(cfg_path),
+                progress=False, install_signals=False)
+    dm.open()
+    try:
+        dm.plan(echo=lambda line: None)
+        assert dm.analysis.chosen == "round_robin" and dm.batch_detector is None and dm.ladder["batch_graph"] is None
+        assert dm.ladder["rungs"][0]["batch_graph"] == "fp32_b5"  # measured, then closed
+    finally:
+        dm.close()

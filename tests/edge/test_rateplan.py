@@ -75,3 +75,50 @@ def test_strict_refusal_under_load_keeps_the_closest_rung_and_stops_the_load():
                     "strict", echo=lambda line: None, load=load)
     assert exc.value.choice.detector is det and exc.value.choice.ladder["intake_load"]["cameras"] == 1
     assert not any(t.is_alive() for t in load._threads)
+
+
+def test_a_detector_of_a_batch_the_bundle_lacks_is_one_line(tmp_path):
+    import sys
+    from pathlib import Path
+
+    from earlap.errors import UserError
+    from edge.detector import Detector
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from _daemon_kit import fixture_bundle
+
+    root = fixture_bundle(tmp_path, batches=(5,), conv_channels=0)
+    det = Detector(root, batch=5, warmup=False)
+    try:
+        assert det.batch == 5 and det.graph_key == "fp32_b5" and [r["key"] for r in det.selection["candidates"]] == ["fp32_b5"]
+    finally:
+        det.close()
+    with pytest.raises(UserError, match=r"no graph for target 'cpu' of batch 3 at 320x192 .*--graph-batch") as e:
+        Detector(root, batch=3)
+    assert "\n" not in str(e.value)
+    with pytest.raises(UserError, match="detector batch must be >= 1"):
+        Detector(root, batch=0)
+
+
+def test_batch_maker_opens_a_batch_detector_only_where_the_rung_has_one(tmp_path):
+    import sys
+    from pathlib import Path
+
+    from edge.bundle import load_bundle
+    from edge.rateplan import batch_maker
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from _daemon_kit import fixture_bundle
+
+    root = fixture_bundle(tmp_path, batches=(5,), conv_channels=0, ladder=[(160, 96)])
+    cfg = SimpleNamespace(detector=SimpleNamespace(graph=None, target="cpu", providers=None, threads=1, allow_fallback=False,
+                                                   backend="ort", iou=None, max_det=None), thresholds=None)
+    make = batch_maker(cfg, load_bundle(root))
+    assert make((320, 192), 1) is None and make((320, 192), 4) is None  # batch 1: the plain detector; 4: none in the bundle
+    det = make((160, 96), 5)
+    try:
+        assert det.batch == 5 and det.graph_key == "fp32_160x96_b5"
+    finally:
+        det.close()
+    cfg.detector.graph = "fp32"
+    assert make((320, 192), 5) is None  # a pinned graph is the only one run
