@@ -239,12 +239,14 @@ EDGE = Path(sys.executable).parent / "edge"
 def test_detector_and_mapper_as_two_edge_run_processes(kit, tmp_path):
     """`edge run --role mapper` and `edge run --role detector` on the same config, two processes:
     every observation the detector sent is reconciled by the mapper, whose outbox holds the
-    reports; the detector has no outbox; the mapper stops on the detector's end message."""
+    reports; the detector has no outbox; the mapper stops on the detector's end message. (The
+    mapper's --duration is only a backstop: on a loaded machine the detector's start-up, which
+    builds the synthetic cache, took over 120 s.)"""
     ep = f"tcp://127.0.0.1:{free_port()}"
     cfg = make(kit, tmp_path, rate={"extra": {"enabled": False}}, split={"endpoint": ep, "commit_interval_s": 0.2},
                filters={"color": {"enabled": False}, "comms": {"min_observations": 1}})
     mapper = subprocess.Popen([str(EDGE), "run", "--role", "mapper", "--config", str(cfg), "--out",
-                               str(tmp_path / "mapper"), "--duration", "120"], stdout=subprocess.PIPE,
+                               str(tmp_path / "mapper"), "--duration", "900"], stdout=subprocess.PIPE,
                               stderr=subprocess.PIPE, text=True)
     try:
         det = subprocess.run([str(EDGE), "run", "--role", "detector", "--config", str(cfg), "--out",
@@ -281,7 +283,7 @@ def test_detector_and_mapper_over_ros2_give_the_reports_of_one_pipeline(kit, tmp
     from edge.config import fastdds_profile_path
     from edge.obsros2 import RosObservationReceiver
 
-    topic = "/earlap/test_roles_run"
+    topic = f"/earlap/test_roles_run_{os.getpid()}"  # another test process on this machine may share the domain
     # the mapper commits once, at the end (as the reference does); f3 solved inline (the same
     # numbers as the worker process, without starting one)
     cfg = make(kit, tmp_path, rate={"extra": {"enabled": False}},
@@ -292,7 +294,7 @@ def test_detector_and_mapper_over_ros2_give_the_reports_of_one_pipeline(kit, tmp
     heard = []
     try:
         mapper = subprocess.Popen([str(EDGE), "run", "--role", "mapper", "--config", str(cfg), "--out",
-                                   str(tmp_path / "mapper"), "--duration", "120"], stdout=subprocess.PIPE,
+                                   str(tmp_path / "mapper"), "--duration", "900"], stdout=subprocess.PIPE,
                                   stderr=subprocess.PIPE, text=True, env=env)
         try:
             det = subprocess.run([str(EDGE), "run", "--role", "detector", "--config", str(cfg), "--out",
