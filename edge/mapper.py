@@ -65,8 +65,10 @@ class Mapper:
             st["first_number"] = n
         last = self._last_n
         if last is not None and n > last + 1:
+            if not st["lost"]:
+                log.warning("mapper: observations %d..%d never arrived (counted as lost; further gaps are counted, "
+                            "not logged)", last + 1, n - 1)
             st["lost"] += n - last - 1
-            log.warning("mapper: observations %d..%d never arrived (counted as lost)", last + 1, n - 1)
         elif last is not None and n <= last:
             st["restarts"] += 1
             log.warning("mapper: the sender's numbers began again at %d after %d (a new detector run)", n, last)

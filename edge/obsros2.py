@@ -42,6 +42,10 @@ that is not there yet. What is not delivered is counted, never silent:
   matched mapper missed, e.g. evicted from a full history while it was behind) and the shortfall
   against the end message's count; and ``lost_reported_by_dds``, the middleware's own
   ``message_lost`` event;
+* a burst of more than ``depth`` observations before the mapper acknowledges them loses the
+  oldest of them on the way (keep-last evicts unacknowledged samples; measured: 3000 back to back
+  lost 0 to 273, each one counted by the mapper, docs/pipeline.md); at a steady 200 a second
+  nothing was lost;
 * the end message is published like an observation; at its stop the detector waits up to
   ``split.end_timeout_s`` for a mapper to be matched and to acknowledge everything
   (``end_delivered`` in its summary: false when no mapper took it in time).
@@ -143,31 +147,34 @@ class RosObservationSender:
                  self.topic, self.domain_id, self.depth)
 
     def send(self, observed) -> None:
-        """``[(Observation, tag), ...]`` from :meth:`edge.pipeline.Pipeline.observe`."""
+        """``[(Observation, tag), ...]`` from :meth:`edge.pipeline.Pipeline.observe`: each one's
+        crop cut (:func:`edge.comms.prepare_crop`), then :meth:`send_prepared`."""
         for obs, _ in observed:
-            n = self.stats["sent"] + 1
-            frames = encode_observation(dataclasses.replace(obs, crop=prepare_crop(self.comms_config, obs), image=None),
-                                        n=n)
-            try:
-                self.pub.publish(to_msg(frames, obs.stamp, obs.camera))
-            except Exception as exc:  # the context went away under us
-                self.stats["publish_failed"] += 1
+            self.send_prepared(dataclasses.replace(obs, crop=prepare_crop(self.comms_config, obs), image=None))
+
+    def send_prepared(self, obs) -> None:
+        """One observation whose crop is already cut (``crop`` set or None, no image): numbered and published."""
+        frames = encode_observation(obs, n=self.stats["sent"] + 1)
+        try:
+            self.pub.publish(to_msg(frames, obs.stamp, obs.camera))
+        except Exception as exc:  # the context went away under us
+            self.stats["publish_failed"] += 1
+            self.stats["dropped"] += 1
+            if self.stats["publish_failed"] == 1:
+                log.warning("split: publishing an observation failed (%s: %s); counted as dropped, further ones "
+                            "are not logged", type(exc).__name__, exc)
+            return
+        self.stats["sent"] += 1
+        if self.pub.get_subscription_count() == 0:
+            self._unmatched += 1
+            if self._unmatched > self.depth:  # the history is full and nobody has taken the oldest: it went
+                self.stats["unmatched_evicted"] += 1
                 self.stats["dropped"] += 1
-                if self.stats["publish_failed"] == 1:
-                    log.warning("split: publishing an observation failed (%s: %s); counted as dropped, further ones "
-                                "are not logged", type(exc).__name__, exc)
-                continue
-            self.stats["sent"] += 1
-            if self.pub.get_subscription_count() == 0:
-                self._unmatched += 1
-                if self._unmatched > self.depth:  # the history is full and nobody has taken the oldest: it went
-                    self.stats["unmatched_evicted"] += 1
-                    self.stats["dropped"] += 1
-                    if self.stats["unmatched_evicted"] == 1:
-                        log.warning("split: no mapper on %s and %d observations queued: the oldest are dropped "
-                                    "(counted; raise split.depth to keep more)", self.topic, self.depth)
-            else:
-                self._unmatched = 0
+                if self.stats["unmatched_evicted"] == 1:
+                    log.warning("split: no mapper on %s and %d observations queued: the oldest are dropped "
+                                "(counted; raise split.depth to keep more)", self.topic, self.depth)
+        else:
+            self._unmatched = 0
 
     def summary(self) -> dict:
         """summary.json's ``split`` on the detector."""

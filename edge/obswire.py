@@ -156,15 +156,19 @@ class ObservationSender:
             raise UserError(f"split.endpoint {endpoint!r}: {exc}; give e.g. tcp://MAPPER_HOST:5600") from None
 
     def send(self, observed) -> None:
-        """``[(Observation, tag), ...]`` from :meth:`edge.pipeline.Pipeline.observe`."""
+        """``[(Observation, tag), ...]`` from :meth:`edge.pipeline.Pipeline.observe`: each one's
+        crop cut (:func:`edge.comms.prepare_crop`), then :meth:`send_prepared`."""
         for obs, _ in observed:
-            msg = encode_observation(dataclasses.replace(obs, crop=prepare_crop(self.comms_config, obs), image=None),
-                                     n=self.stats["sent"] + 1)
-            try:
-                self._sock.send_multipart(msg, flags=self._zmq.NOBLOCK)
-                self.stats["sent"] += 1
-            except self._zmq.Again:
-                self.stats["dropped"] += 1
+            self.send_prepared(dataclasses.replace(obs, crop=prepare_crop(self.comms_config, obs), image=None))
+
+    def send_prepared(self, obs: Observation) -> None:
+        """One observation whose crop is already cut (``crop`` set or None, no image): numbered and queued."""
+        msg = encode_observation(obs, n=self.stats["sent"] + 1)
+        try:
+            self._sock.send_multipart(msg, flags=self._zmq.NOBLOCK)
+            self.stats["sent"] += 1
+        except self._zmq.Again:
+            self.stats["dropped"] += 1
 
     def summary(self) -> dict:
         """summary.json's ``split`` on the detector."""
