@@ -28,6 +28,11 @@ rate:
   overhead_ms: 1.0              # per inference beyond the measured latency (hand-off)
   warmup_runs: 2                # detector runs discarded before measuring
   measure_runs: 30              # detector runs measured per plan; feasibility uses their 95th percentile
+  intake_load: true             # measure while the intake's own work (every camera's sharpness at its rate) runs beside
+  intake_load_hz: 25.0          # the intake load's frame rate for a camera whose stream states none
+  step_down: true               # while running, step to a lower rung when the detector's runs no longer fit the plan
+  step_down_window: 25          # runs per block judged by their 95th percentile
+  step_down_strikes: 2          # blocks in a row over the allowed run time before a step down
   stall_after_s: 0.3            # a camera with no frame for this long leaves the cycle
   extra:
     enabled: true               # spare capacity to cameras that see something
