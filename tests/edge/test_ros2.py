@@ -329,21 +329,21 @@ def test_without_rclpy_one_line_naming_the_extra(world, tmp_path):
     r = subprocess.run([sys.executable, "-c", block + "sys.exit(main(['--help']))"], capture_output=True, text=True,
                        env=env, timeout=120)
     assert r.returncode == 0 and "run" in r.stdout, r.stderr
-    code = block + (f"import edge.sources, edge.config\nassert 'rclpy' not in sys.modules\n"
-                    f"sys.exit(main(['run', '--config', {str(cfg)!r}, '--out', {str(tmp_path / 'out')!r}, '--duration', '1']))")
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=180)
-    assert r.returncode == 2, (r.stdout, r.stderr)
-    lines = [ln for ln in r.stderr.splitlines() if "rclpy" in ln]
-    assert len(lines) == 1 and "pip install 'earlap-edge[ros2]'" in lines[0] and "sources[0]" in lines[0], r.stderr
-    # the two computers over ROS 2 (split.transport ros2): the mapper says it before it starts anything
+    # and the two computers over ROS 2 (split.transport ros2): the mapper says it before it starts
+    # anything (in the same interpreter: one start-up fewer)
     (tmp_path / "split").mkdir()
     cfg2 = daemon_config(tmp_path / "split", world["rig_path"], bundle, tmp_path / "cache",
                          split={"transport": "ros2", "domain_id": DOMAIN})
-    code = block + f"sys.exit(main(['run', '--role', 'mapper', '--config', {str(cfg2)!r}, '--out', {str(tmp_path / 'm')!r}]))"
+    code = block + (f"import edge.sources, edge.config\nassert 'rclpy' not in sys.modules\n"
+                    f"rc = main(['run', '--role', 'mapper', '--config', {str(cfg2)!r}, '--out', {str(tmp_path / 'm')!r}])\n"
+                    "print('MAPPER-RC', rc, file=sys.stderr, flush=True)\n"
+                    f"sys.exit(main(['run', '--config', {str(cfg)!r}, '--out', {str(tmp_path / 'out')!r}, '--duration', '1']))")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=180)
-    assert r.returncode == 2, (r.stdout, r.stderr)
-    lines = [ln for ln in r.stderr.splitlines() if "rclpy" in ln]
-    assert len(lines) == 1 and "pip install 'earlap-edge[ros2]'" in lines[0] and "split.transport ros2" in lines[0], r.stderr
+    assert r.returncode == 2 and "MAPPER-RC 2" in r.stderr, (r.stdout, r.stderr)
+    mapper_err, _, source_err = r.stderr.partition("MAPPER-RC 2")
+    for err, where in ((mapper_err, "split.transport ros2"), (source_err, "sources[0]")):
+        lines = [ln for ln in err.splitlines() if "rclpy" in ln]
+        assert len(lines) == 1 and "pip install 'earlap-edge[ros2]'" in lines[0] and where in lines[0], r.stderr
 
 
 def test_the_shipped_fastdds_profile_is_the_measured_one_and_fast_dds_loads_it():
