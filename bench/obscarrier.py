@@ -5,9 +5,9 @@ For each carrier of ``split.transport`` (``zmq``: :mod:`edge.obswire`, ``ros2``:
 both on this one machine, ROS 2 with localhost-only discovery and Fast DDS's default transports):
 a mapper process (:class:`edge.mapper.Mapper` on the carrier's receiver, f3/f4 replaced by a
 no-op, so only the carrier and the loss accounting run) and, in this process, the carrier's real
-sender (:func:`edge.obswire.make_sender`) sending one observation of the test scene (its JPEG crop
-cut once, so the crop's encoding, the same for both carriers, is not in the figures) with
-``send_prepared``:
+sender (:func:`edge.obswire.make_sender`) sending one observation (:func:`one_observation`; its
+JPEG crop cut once, so the crop's encoding, the same for both carriers, is not in the figures)
+with ``send_prepared``:
 
 * **paced**: ``--hz`` observations per second for ``--seconds`` (the daemon sends a detection
   batch's observations at a time, a few tens to hundreds a second);
@@ -60,21 +60,27 @@ def _mapper_main(spec_json: str) -> int:
 
 
 def one_observation():
-    """An observation of tests/edge/test_roles.py's scene with its crop cut (about 1 kB of header,
-    10 kB of JPEG)."""
-    sys.path.insert(0, str(ROOT))
-    from calib import load_rig
-    from tests.edge.test_pipeline import RIG_PATH, make_pipeline
-    from tests.edge.test_roles import frames
+    """One observation as the detector sends it: a 1280x800 frame of blurred noise (docs/pipeline.md
+    sizes f4's crops on such frames), a 120x160 box, the crop cut by f4's own code
+    (:func:`edge.comms.prepare_crop`, the default CommsConfig), every numeric field set."""
+    import cv2
+    import numpy as np
 
-    from edge.comms import prepare_crop
+    from edge.comms import CommsConfig, prepare_crop
+    from edge.observation import Observation
 
-    rig = load_rig(RIG_PATH)
-    p, scans, _ = make_pipeline(rig)
-    scan, wf, dets = frames(rig, n=1)[0]
-    scans.add(scan)
-    obs = p.observe("front", wf, dets)[0][0]
-    return dataclasses.replace(obs, crop=prepare_crop(p.f4.config, obs), image=None), p.f4.config
+    rng = np.random.default_rng(7)
+    img = cv2.GaussianBlur(rng.integers(0, 256, (800, 1280, 3), dtype=np.uint8), (0, 0), 2.0)
+    ray = np.array([0.1, -0.05, 0.99]) / np.linalg.norm([0.1, -0.05, 0.99])
+    T = np.eye(4)
+    T[:3, 3] = (3.25, -1.5, 0.4)
+    obs = Observation(camera="front", stamp=1712345678.123456, label=2, confidence=0.8731, g_col=0.91, g_size=0.77,
+                      range_m=6.42, range_spread_m=0.18, range_points=57,
+                      box=np.array([600.5, 350.25, 720.75, 510.0], np.float32), ray_camera=ray, ray_base=ray[[2, 0, 1]],
+                      ray_world=ray[[2, 0, 1]], T_world_base=T, T_base_camera=np.eye(4), image=img, seq=4242,
+                      sharpness=123.4, brightness=97.5, size_range_m=6.1)
+    comms = CommsConfig()
+    return dataclasses.replace(obs, crop=prepare_crop(comms, obs), image=None), comms
 
 
 def run_one(transport: str, kind: str, n: int, hz: float | None, obs, comms, k: int) -> dict:

@@ -43,9 +43,9 @@ that is not there yet. What is not delivered is counted, never silent:
   against the end message's count; and ``lost_reported_by_dds``, the middleware's own
   ``message_lost`` event;
 * a burst of more than ``depth`` observations before the mapper acknowledges them loses the
-  oldest of them on the way (keep-last evicts unacknowledged samples; measured: 3000 back to back
-  lost 0 to 273, each one counted by the mapper, docs/pipeline.md); at a steady 200 a second
-  nothing was lost;
+  oldest of them on the way (keep-last evicts unacknowledged samples; measured with
+  ``python -m bench.obscarrier``: 3000 back to back lost 0 to 51, each one counted by the mapper,
+  docs/pipeline.md); at a steady 200 a second nothing was lost;
 * the end message is published like an observation; at its stop the detector waits up to
   ``split.end_timeout_s`` for a mapper to be matched and to acknowledge everything
   (``end_delivered`` in its summary: false when no mapper took it in time).
