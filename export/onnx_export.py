@@ -269,6 +269,40 @@ def attach_image_input(proto, fold_first_q: bool = False):
     return m
 
 
+def detach_image_input(proto):
+    """The float-input core of an FP32 graph made by :func:`attach_image_input` (its
+    ``Cast -> Mul(1/255) -> Transpose`` preamble removed, the input float (1, 3, H, W) again); a
+    graph that already takes float NCHW is returned as a copy. Returns a new ModelProto."""
+    import onnx
+    from onnx import TensorProto, helper
+
+    m = copy.deepcopy(proto)
+    g = m.graph
+    inp = next(v for v in g.input if v.name == INPUT_NAME)
+    if inp.type.tensor_type.elem_type == TensorProto.FLOAT:
+        return m
+    pre = [nd for nd in g.node if nd.name.startswith("/preprocess/")]
+    if [nd.op_type for nd in pre] != ["Cast", "Mul", "Transpose"]:
+        raise ValueError("the graph's uint8 input is not attach_image_input's Cast -> Mul -> Transpose (an INT8 graph?)")
+    inner = pre[-1].output[0]
+    n, h, w, c = [d.dim_value for d in inp.type.tensor_type.shape.dim]
+    for nd in pre:
+        g.node.remove(nd)
+    for nd in g.node:
+        for k, name in enumerate(nd.input):
+            if name == inner:
+                nd.input[k] = INPUT_NAME
+    idx = list(g.input).index(inp)
+    g.input.remove(inp)
+    g.input.insert(idx, helper.make_tensor_value_info(INPUT_NAME, TensorProto.FLOAT, [n, c, h, w]))
+    used = {i for nd in g.node for i in nd.input}
+    inits = [t for t in g.initializer if t.name in used]
+    del g.initializer[:]
+    g.initializer.extend(inits)
+    onnx.checker.check_model(m)
+    return m
+
+
 def save_onnx(proto, path: str | os.PathLike) -> None:
     """Write atomically (temp file in the same folder, then rename)."""
     import onnx

@@ -219,13 +219,16 @@ def calibrate(core, frames, path, *, channels: str = "rgb", act: str = "relu", t
     return path
 
 
-def quantize(spec: GraphSpec, core, ranges, *, act: str = "relu"):
+def quantize(spec: GraphSpec, core, ranges, *, act: str = "relu", nodes_to_quantize=None):
     """Stage *quantize*: the INT8 graph (float input) of ``spec``'s target and form from the FP32
     core at ``core`` and its ``ranges`` (``export.quantize.quantize_core``; only the settings that
-    differ from its defaults are passed)."""
+    differ from its defaults are passed). ``nodes_to_quantize``: only these nodes (the sensitivity
+    screen's one layer alone quantized)."""
     if not spec.int8:
         raise ValueError(f"{spec} is an FP32 graph: nothing to quantize")
     kw = {}
+    if nodes_to_quantize is not None:
+        kw["nodes_to_quantize"] = list(nodes_to_quantize)
     if op_types(act) != qz.OP_TYPES:
         kw["op_types"] = op_types(act)
     if spec.target == "cpu":
@@ -308,7 +311,7 @@ def model_graph(spec: GraphSpec, model, imgsz, work, *, frames=None, path=None, 
             return core(batch)
         what = spec.target + (f"-{spec.cpu_form}" if spec.target == "cpu" else "") + ("" if spec.per_channel else "-pt")
         if spec.precision is not None:
-            what += f"-{spec.precision.first_conv}-{spec.precision.detect}"
+            what += f"-{spec.precision.tag()}"
         path = work / f"{spec.model}-{w}x{h}-b{batch}{bgr}-{what}{'-img' if spec.image_input else ''}.onnx"
     return graph_file(spec, path, lambda: core(batch), ranges, act=act, timings=timings)
 

@@ -63,12 +63,27 @@ class Precision:
 
     first_conv: str = "int8"
     detect: str = "int8-float-out"
+    #: more Conv nodes kept in float, by ONNX node name (``/model.3/conv/Conv``; ``--fp32-layers``):
+    #: each is left out of quantization and reads the float tensor of its input, as the two above
+    fp32_layers: tuple[str, ...] = ()
 
     def __post_init__(self):
         if self.first_conv not in ("int8", "fp32"):
             raise ValueError(f"first_conv must be int8 or fp32, got {self.first_conv!r}")
         if self.detect not in ("int8", "int8-float-out", "fp32"):
             raise ValueError(f"detect must be int8, int8-float-out or fp32, got {self.detect!r}")
+        if isinstance(self.fp32_layers, str):
+            raise ValueError("fp32_layers is a sequence of Conv node names, not one string")
+        self.fp32_layers = tuple(dict.fromkeys(self.fp32_layers))
+
+    def tag(self) -> str:
+        """A short file-name tag of this precision (``int8-int8-float-out``, plus ``-f<N>-<hash>`` with fp32 layers)."""
+        t = f"{self.first_conv}-{self.detect}"
+        if self.fp32_layers:
+            import hashlib
+
+            t += f"-f{len(self.fp32_layers)}-" + hashlib.sha1("\n".join(sorted(self.fp32_layers)).encode()).hexdigest()[:8]
+        return t
 
 
 def _drop_unused_initializers(g) -> None:
@@ -116,8 +131,11 @@ FORM_TEXT = {"u8s8": "U8S8", "u8s8_rr": "U8S8 7-bit weights (reduce_range)", "u8
 
 
 def describe(target: str, precision: Precision, n_calib: int, per_channel_cpu: bool = True, form: str = "u8s8",
-             calibrator: str = "minmax") -> dict:
-    """The ``quantization`` record of a bundle graph entry (``calibration``: :func:`calibrator_label`)."""
+             calibrator: str = "minmax", fp32_convs=None) -> dict:
+    """The ``quantization`` record of a bundle graph entry (``calibration``: :func:`calibrator_label`).
+    With ``--fp32-layers`` it has ``fp32_layers`` (that list); ``fp32_convs`` (:func:`float_convs`:
+    every Conv node kept in float, the first conv's and Detect's included) is recorded when not
+    empty: the list TensorRT's ``--layerPrecisions`` gets."""
     if target == "tensorrt":
         d = {
             "format": "QDQ", "calibration": calibrator_label(calibrator), "activations": "int8 symmetric per-tensor",
@@ -135,6 +153,10 @@ def describe(target: str, precision: Precision, n_calib: int, per_channel_cpu: b
             "bias": "int32", "form": FORM_TEXT[form],
         }
     d.update({"calibration_images": int(n_calib), "first_conv": precision.first_conv, "detect": precision.detect})
+    if precision.fp32_layers:  # absent when empty: the records of builds without --fp32-layers stay as they were
+        d["fp32_layers"] = list(precision.fp32_layers)
+    if fp32_convs:
+        d["fp32_convs"] = list(fp32_convs)
     return d
 
 
@@ -199,7 +221,35 @@ def fp32_layers(proto, precision: Precision) -> list[str]:
         out += [f"{det}.m.{k} (Detect output conv)" for k in range(len(roles["detect_convs"]))]
     elif precision.detect == "int8-float-out":
         out += [f"{det}.m.{k} output (raw logits, float)" for k in range(len(roles["detect_convs"]))]
+    named = set(float_convs(proto, Precision(precision.first_conv, precision.detect)))
+    out += [f"{n} (--fp32-layers)" for n in precision.fp32_layers if n not in named]
     return out
+
+
+def quantizable_convs(proto, precision: Precision | None = None) -> list[str]:
+    """The Conv nodes the quantizer quantizes under ``precision``'s first-conv and Detect choices
+    (its ``fp32_layers`` list aside), in graph order: what ``--fp32-layers`` may name."""
+    precision = precision or Precision()
+    skip = set(float_convs(proto, Precision(precision.first_conv, precision.detect)))
+    return [n.name for n in proto.graph.node if n.op_type == "Conv" and n.name not in skip]
+
+
+def float_convs(proto, precision: Precision) -> list[str]:
+    """The Conv nodes ``precision`` keeps in float, in graph order: the first conv (``fp32``), the
+    Detect output convs (``fp32``) and the ``fp32_layers`` list. The one list the cpu graph excludes
+    from quantization and TensorRT's ``--layerPrecisions`` names. ValueError for a name that is
+    not a Conv node of ``proto``."""
+    roles = layer_nodes(proto)
+    want = set(precision.fp32_layers)
+    if precision.first_conv == "fp32":
+        want |= set(roles["first_conv"])
+    if precision.detect == "fp32":
+        want |= set(roles["detect_convs"])
+    convs = [n.name for n in proto.graph.node if n.op_type == "Conv"]
+    missing = sorted(set(precision.fp32_layers) - set(convs))
+    if missing:
+        raise ValueError(f"not a Conv node of the graph: {', '.join(missing)} (names look like {convs[min(1, len(convs) - 1)]})")
+    return [c for c in convs if c in want]
 
 
 def _remove_output_qdq(proto, conv_names) -> int:
@@ -235,12 +285,21 @@ def _remove_output_qdq(proto, conv_names) -> int:
     return len(drop)
 
 
-def _float_inputs(proto, node_names) -> int:
+def _float_inputs(proto, node_names, core=None) -> int:
     """Feed the named (excluded) nodes the float tensor behind their ``Q -> DQ`` input, so a layer
     kept in float really reads float (onnxruntime leaves excluded nodes on the dequantized,
-    int8-rounded tensor when a neighbour shares it). Orphaned Q/DQ nodes are removed."""
+    int8-rounded tensor when a neighbour shares it). Orphaned Q/DQ nodes are removed.
+
+    With the FP32 ``core`` the graph came from: where the quantizer removed a ReLU (the cpu form
+    folds it into the Q's range: the Q clips at 0), the float tensor behind the Q is the
+    convolution's output *before* the ReLU, under the ReLU output's name; such a reader gets the
+    ReLU back (one ``Relu`` node per tensor, after its producer), so it reads what the core computes."""
+    from onnx import helper
+
     g = proto.graph
     producer = {o: n for n in g.node for o in n.output}
+    core_op = {o: n.op_type for n in core.graph.node for o in n.output} if core is not None else {}
+    relu: dict[str, object] = {}
     changed = 0
     for n in g.node:
         if n.name not in node_names:
@@ -252,9 +311,59 @@ def _float_inputs(proto, node_names) -> int:
             q = producer.get(dq.input[0])
             if q is None or q.op_type != "QuantizeLinear":
                 continue
-            n.input[k] = q.input[0]
+            src = q.input[0]
+            p = producer.get(src)
+            if core_op.get(src) == "Relu" and p is not None and p.op_type != "Relu":
+                if src not in relu:
+                    relu[src] = helper.make_node("Relu", [src], [src + "_float_relu"], name=p.name + "_float_relu")
+                src = relu[src].output[0]
+            n.input[k] = src
             changed += 1
+    if relu:  # each new ReLU right after the node whose output it reads (the graph stays sorted)
+        after = {id(producer[t]): r for t, r in relu.items()}
+        nodes = []
+        for nd in g.node:
+            nodes.append(nd)
+            if id(nd) in after:
+                nodes.append(after[id(nd)])
+        del g.node[:]
+        g.node.extend(nodes)
     _drop_dead(proto)
+    return changed
+
+
+def _float_params(q, core, node_names) -> int:
+    """Give the named nodes of the quantized graph ``q`` their float initializers from ``core``
+    again where onnxruntime left them a dequantized one (with ``nodes_to_quantize`` it still
+    quantizes some biases of nodes outside the list)."""
+    g = q.graph
+    producer = {o: n for n in g.node for o in n.output}
+    inits = {t.name for t in g.initializer}
+    core_nodes = {n.name: n for n in core.graph.node}
+    core_inits = {t.name: t for t in core.graph.initializer}
+    changed, drop = 0, set()
+    for n in g.node:
+        src = core_nodes.get(n.name)
+        if n.name not in node_names or src is None:
+            continue
+        for k, i in enumerate(n.input):
+            dq = producer.get(i)
+            if dq is None or dq.op_type != "DequantizeLinear" or dq.input[0] not in inits or k >= len(src.input):
+                continue
+            orig = src.input[k]
+            if orig in core_inits:
+                if dq.output[0] == orig:  # the DQ took the initializer's own name: it goes
+                    drop.add(id(dq))
+                if orig not in inits:
+                    g.initializer.append(core_inits[orig])
+                    inits.add(orig)
+                n.input[k] = orig
+                changed += 1
+    if drop:
+        keep = [n for n in g.node if id(n) not in drop]
+        del g.node[:]
+        g.node.extend(keep)
+    _drop_dead(q)
     return changed
 
 
@@ -424,34 +533,41 @@ def load_ranges(cache_path) -> dict[str, tuple[float, float]]:
 
 
 def quantize_core(core_path, out_path, target: str, cache_path, precision: Precision | None = None,
-                  op_types=None, per_channel_cpu: bool = True, form: str = "u8s8"):
-    """Quantize the FP32 core graph for ``target`` with the cached ranges; returns the ModelProto."""
+                  op_types=None, per_channel_cpu: bool = True, form: str = "u8s8", nodes_to_quantize=None):
+    """Quantize the FP32 core graph for ``target`` with the cached ranges; returns the ModelProto.
+    The layers ``precision`` keeps in float (:func:`float_convs`) are onnxruntime's
+    ``nodes_to_exclude`` and read float inputs; ``nodes_to_quantize`` (onnxruntime's option):
+    quantize only these nodes, and every other node reads float (so only their inputs and weights
+    are int8; None: every node of ``op_types``)."""
     import onnx
     from onnxruntime.quantization import quantize_static
 
     precision = precision or Precision()
     proto = onnx.load(str(core_path))
     roles = layer_nodes(proto)
-    exclude = list(roles["decode"])
-    if precision.first_conv == "fp32":
-        exclude += roles["first_conv"]
-    if precision.detect == "fp32":
-        exclude += roles["detect_convs"]
+    kept_float = float_convs(proto, precision)  # ValueError for an fp32_layers name the graph lacks
+    exclude = list(roles["decode"]) + kept_float
     kw = target_settings(target, per_channel_cpu, form)
+    extra = {}
+    if nodes_to_quantize is not None:  # the sensitivity screen's "this layer alone quantized"
+        extra["nodes_to_quantize"] = list(nodes_to_quantize)
     with tempfile.TemporaryDirectory(prefix="quant-") as td:
         tmp = os.path.join(td, "q.onnx")
         with quiet_ort():
             quantize_static(
                 str(core_path), tmp, calibration_data_reader=None, calibrate_method=cache_method(cache_path),
                 op_types_to_quantize=list(op_types or OP_TYPES), nodes_to_exclude=exclude,
-                calibration_cache_path=str(cache_path), **kw,
+                calibration_cache_path=str(cache_path), **kw, **extra,
             )
         q = onnx.load(tmp)
     if precision.detect == "int8-float-out":
         _remove_output_qdq(q, roles["detect_convs"])
-    kept_float = (roles["first_conv"] if precision.first_conv == "fp32" else []) + (
-        roles["detect_convs"] if precision.detect == "fp32" else [])
     if kept_float:
-        _float_inputs(q, set(kept_float))
+        _float_inputs(q, set(kept_float), proto)
+    if nodes_to_quantize is not None:  # every other node reads float: only these nodes' inputs and weights are int8
+        others = {n.name for n in q.graph.node if n.name not in set(nodes_to_quantize)
+                  and n.op_type not in ("QuantizeLinear", "DequantizeLinear")}
+        _float_params(q, proto, others)
+        _float_inputs(q, others, proto)
     # quantize_static leaves the model's metadata as it was; keep it and say what happened.
     return q
