@@ -37,7 +37,10 @@ def run(args) -> int:
             calib, int8 = b.path(entry), True
     engine = Path(args.engine) if args.engine else Path(args.bundle) / "tensorrt" / f"{Path(g.file).stem}.engine"
     engine.parent.mkdir(parents=True, exist_ok=True)
+    # the layers the bundle keeps in float (its tensorrt graph's record; the FP32 graph's implicit INT8 takes the same)
+    src = g if args.graph == "tensorrt" else b.info.graphs.get("tensorrt", g)
+    fp32_layers = list((src.quantization or {}).get("fp32_convs", []))
     build_engine(b.path(g), engine, int8=int8, fp16=not args.no_fp16, calib_cache=calib, workspace_mib=args.workspace_mib,
-                 timing_cache=engine.parent / "timing.cache")
+                 timing_cache=engine.parent / "timing.cache", fp32_layers=fp32_layers if int8 else ())
     print(f"engine written to {engine}")
     return 0

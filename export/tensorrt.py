@@ -87,8 +87,11 @@ def build_script(engines: list[dict], workspace_mib: int = 2048) -> str:
     """The bash script that builds every engine on the Jetson with trtexec.
 
     ``engines``: ``{"name" (the graph key), "onnx" (path relative to the bundle), "explicit" (bool),
-    "int8" (bool, default True), "calib" (path relative to the bundle or None)}``. Each engine is
-    written as ``tensorrt/<onnx file stem>.engine``.
+    "int8" (bool, default True), "calib" (path relative to the bundle or None), "fp32_layers" (the
+    layers kept in float: ONNX node names, which TensorRT's ONNX parser gives its layers; optional)}``.
+    Each engine is written as ``tensorrt/<onnx file stem>.engine``; an engine with ``fp32_layers``
+    gets ``--layerPrecisions=NAME:fp32,...`` with ``--precisionConstraints=obey`` (TensorRT must
+    not run them in int8 or fp16 even where it would be faster).
     """
     lines = [
         "#!/usr/bin/env bash",
@@ -118,6 +121,7 @@ def build_script(engines: list[dict], workspace_mib: int = 2048) -> str:
         flags = ["--int8", "--fp16"] if e.get("int8", True) else ["--fp16"]
         if e.get("calib"):
             flags.append(f'--calib="$BUNDLE/{e["calib"]}"')
+        flags += layer_precision_flags(e.get("fp32_layers") or ())
         cmd = (
             f'"$TRTEXEC" --onnx="$BUNDLE/{e["onnx"]}" {" ".join(flags)} '
             f'--memPoolSize=workspace:"$WORKSPACE_MIB" '
@@ -136,17 +140,31 @@ def build_script(engines: list[dict], workspace_mib: int = 2048) -> str:
     return "\n".join(lines)
 
 
+def layer_precision_flags(fp32_layers) -> list[str]:
+    """trtexec's flags that keep these layers (ONNX node names) in FP32: ``--layerPrecisions`` and
+    ``--precisionConstraints=obey``, shell-quoted; [] for none."""
+    names = list(fp32_layers)
+    if not names:
+        return []
+    bad = [n for n in names if not n or any(c in n for c in ",:") or any(c.isspace() for c in n)]
+    if bad:  # trtexec splits the spec at ',' and ':'
+        raise ValueError(f"layer names trtexec cannot take in --layerPrecisions: {bad}")
+    return [shlex.quote("--layerPrecisions=" + ",".join(f"{n}:fp32" for n in names)), "--precisionConstraints=obey"]
+
+
 def write_build_script(path: str | os.PathLike, engines: list[dict], workspace_mib: int = 2048) -> None:
     atomic_write_text(Path(path), build_script(engines, workspace_mib), perm=default_file_mode(executable=True))
 
 
 def build_engine(onnx_path: str | os.PathLike, engine_path: str | os.PathLike, *, int8: bool = True, fp16: bool = True,
                  calib_cache: str | os.PathLike | None = None, workspace_mib: int = 2048,
-                 timing_cache: str | os.PathLike | None = None) -> Path:
+                 timing_cache: str | os.PathLike | None = None, fp32_layers=()) -> Path:
     """Build a serialized engine with the ``tensorrt`` Python package (on the Jetson).
 
     For an explicitly quantized graph leave ``calib_cache`` None; for the FP32 graph give the
-    bundle's ``tensorrt/fp32.calib`` for implicit INT8.
+    bundle's ``tensorrt/fp32.calib`` for implicit INT8. ``fp32_layers``: layer (ONNX node) names
+    held in FP32 with precision constraints obeyed (trtexec's ``--layerPrecisions``). Not run here:
+    no TensorRT on the build machines.
     """
     try:
         import tensorrt as trt  # noqa: PLC0415
@@ -172,6 +190,20 @@ def build_engine(onnx_path: str | os.PathLike, engine_path: str | os.PathLike, *
         config.set_flag(trt.BuilderFlag.FP16)
     if int8:
         config.set_flag(trt.BuilderFlag.INT8)
+    keep = set(fp32_layers or ())
+    if keep:
+        found = set()
+        for i in range(network.num_layers):
+            layer = network.get_layer(i)
+            if layer.name in keep:
+                layer.precision = trt.float32
+                for k in range(layer.num_outputs):
+                    layer.set_output_type(k, trt.float32)
+                found.add(layer.name)
+        if keep - found:
+            raise UserError(f"{onnx_path}: no TensorRT layer named {sorted(keep - found)[0]!r} (of the bundle's fp32 layers); "
+                            "rebuild the bundle with this TensorRT's layer names")
+        config.set_flag(trt.BuilderFlag.OBEY_PRECISION_CONSTRAINTS)
     if calib_cache is not None:
         cache_bytes = Path(calib_cache).read_bytes()
 
