@@ -88,6 +88,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "(else int8-float-out) (default auto)")
     q.add_argument("--int8-tolerance", type=float, default=0.5, metavar="POINTS",
                    help="auto precision: the fastest choice whose cpu INT8 mAP50 is within POINTS (x100) of the FP32 graph's (default 0.5)")
+    q.add_argument("--fp32-layers", metavar="auto:POINTS|NAME,...",
+                   help="more Conv layers kept in float (ONNX node names, e.g. /model.2/cv1/conv/Conv), or auto:POINTS: the fewest "
+                        "that bring each cpu graph within POINTS (x100) of the FP32 graph's val mAP50 (greedy along "
+                        "edge-export sensitivity's ranking; needs --data)")
     q.add_argument("--cpu-per-tensor", action="store_true", help="cpu target: per-tensor weight scales (default per-channel)")
     q.add_argument("--cpu-forms", default="u8s8,u8s8_rr", metavar="LIST",
                    help="INT8 forms of the cpu graph: u8s8 (fastest with VNNI), u8s8_rr (7-bit weights: exact without VNNI), "
@@ -158,6 +162,47 @@ def _choose_precision(opts, stages: StageTable, make, work: Path, input_format: 
     return best[0], search, {"cpu": best[2]} if "cpu" in opts.targets else {}
 
 
+def _check_fp32_names(model, names, imgsz) -> None:
+    """``--fp32-layers NAME,...`` against the Conv nodes of the model's graph, before any work (an
+    FP32 core at the smallest input: the node names do not depend on the size, pruning or the swap)."""
+    s = int(max(model.stride))
+    core = pipeline.core_graph(model, (s, s))
+    convs = qz.quantizable_convs(core, qz.Precision("int8", "int8"))
+    missing = [n for n in names if n not in convs]
+    if missing:
+        raise OptionError("{fp32_layers} " + f"{missing[0]!r}: the graph has no such Conv node; names look like {convs[1]!r} "
+                          "(edge-export sensitivity lists them all)", "fp32_layers")
+
+
+def _auto_fp32_layers(opts, stages: StageTable, make, work: Path, input_format: str, names, ref_map50, precision, form,
+                      core_path, cache, frames, act, exact: bool, base_map50: float | None = None):
+    """``--fp32-layers auto:POINTS`` for the cpu graph of ``form``: the layers export.sensitivity's
+    greedy search keeps in float (``base_map50``: that graph's mAP50 without any, where the
+    precision search measured it already). Returns (Precision, record)."""
+    from export import sensitivity as sens
+
+    def map50_of(layers):
+        if not layers and base_map50 is not None:
+            return base_map50
+        prec = dataclasses.replace(precision, fp32_layers=precision.fp32_layers + tuple(layers))
+        path = work / "candidate.onnx"
+        save_onnx(make("cpu", prec, form), path)
+        ev = stages.eval_graph(path, input_format, opts.channels, names, optimization="all" if exact else "disable")
+        log.info("--fp32-layers auto, cpu %s: %d float layer(s): mAP50 %.4f (FP32 graph %.4f)", form, len(layers), ev.map50, ref_map50)
+        return float(ev.map50)
+
+    idx = np.unique(np.linspace(0, len(frames) - 1, min(sens.SCREEN_IMAGES, len(frames))).round().astype(int))
+    spec = pipeline.GraphSpec("final", "cpu", form, per_channel=not opts.cpu_per_tensor, precision=precision, channels=opts.channels)
+    res = sens.auto_fp32_layers(core_path, cache, spec, frames[idx], points=opts.fp32_auto, ref_map50=ref_map50, map50_of=map50_of,
+                                act=act, exact=exact, threads=opts.threads)
+    rec = {"form": form, "points": opts.fp32_auto, "layers": res["layers"], "map50": res["map50"], "met": res["met"],
+           "trials": res["trials"], "search": "greedy along the screen's ranking, then a drop pass (export.sensitivity)"}
+    if res["screen"] is not None:
+        rec["screen_images"] = res["screen"]["images"]
+        rec["ranking"] = [r["layer"] for r in sorted(res["screen"]["rows"], key=lambda r: -r["gain"])][: sens.AUTO_MAX_LAYERS]
+    return dataclasses.replace(precision, fp32_layers=precision.fp32_layers + tuple(res["layers"])), rec
+
+
 def _probe(path: Path):
     """The graph's output on a fixed input (to prove a rewrite changed nothing)."""
     from export.onnx_export import ort_session
@@ -219,6 +264,9 @@ def _graphs(model, opts: BuildOptions, calib_images, imgsz, tmp: Path, work: Pat
     base_spec = pipeline.GraphSpec("final", image_input=opts.image_input, per_channel=not opts.cpu_per_tensor,
                                    channels=opts.channels)
     precision = None
+    prec_of: dict = {}
+    # the layers TensorRT keeps in float (both engines): the tensorrt graph's, else the first cpu form's
+    trt_convs: list[str] = []
     (tmp / "tensorrt").mkdir()
     for ri, size in enumerate(rungs):
         main = ri == 0
@@ -254,19 +302,43 @@ def _graphs(model, opts: BuildOptions, calib_images, imgsz, tmp: Path, work: Pat
         if main:
             precision, search, made = _choose_precision(opts, stages, make, work, input_format, model.names,
                                                         ref_map50=row["map50"], exact=("u8s8" in exact_here))
+            if opts.fp32_names:
+                precision = dataclasses.replace(precision, fp32_layers=tuple(opts.fp32_names))
+                made = {}  # the candidates were made without the list
             made_by["int8_choice"] = {"first_conv": precision.first_conv, "detect": precision.detect, "search": search,
                                       "tolerance_points": opts.int8_tolerance}
+            if opts.fp32_names:
+                made_by["int8_choice"]["fp32_layers"] = list(opts.fp32_names)
             if search:
                 notes.append("INT8 precision chosen by measurement (cpu graph mAP50 on the val split): " + "; ".join(
                     f"first conv {c['first_conv']}, Detect {c['detect']}: {c['map50']:.4f}" for c in search)
                     + f" -> first conv {precision.first_conv}, Detect {precision.detect}")
+            # per cpu form: the layers --fp32-layers auto keeps in float (the tensorrt graph and the
+            # ladder take their form's, tensorrt the first form's); otherwise one precision for all
+            prec_of = {f: precision for f in opts.cpu_forms}
+            if opts.fp32_auto is not None:
+                made_by["int8_choice"]["fp32_layers_auto"] = []
+                measured = next((c["map50"] for c in search if (c["first_conv"], c["detect"]) == (precision.first_conv, precision.detect)),
+                                None)  # the precision search's graph: the u8s8 form, evaluated as below
+                for f in opts.cpu_forms:
+                    prec_of[f], rec = _auto_fp32_layers(opts, stages, make, work, input_format, model.names, row["map50"], precision,
+                                                        f, core_path, cache, frames, model.act, exact=f in exact_here,
+                                                        base_map50=measured if f == "u8s8" else None)
+                    made_by["int8_choice"]["fp32_layers_auto"].append(rec)
+                    notes.append(f"--fp32-layers auto:{opts.fp32_auto:g}, cpu {f}: {len(rec['layers'])} layer(s) kept in float "
+                                 f"({', '.join(rec['layers']) or 'none'}): mAP50 {rec['map50']:.4f} against FP32 {row['map50']:.4f}"
+                                 + ("" if rec["met"] else " (NOT within: the most accurate set tried)"))
+                if any(prec_of[f] != precision for f in opts.cpu_forms):
+                    made = {}
         md = metadata(model, size, input_format, opts.channels)
         jobs = [("cpu", f) for f in opts.cpu_forms] if "cpu" in opts.targets else []
         if main and "tensorrt" in opts.targets:
             jobs.append(("tensorrt", None))
         for target, form in jobs:
-            q = (made.get(target) if form in (None, "u8s8") else None) or make(target, precision, form or "u8s8")
-            desc = qz.describe(target, precision, len(frames), base_spec.per_channel, form or "u8s8", opts.calibrate)
+            gprec = prec_of[form] if form else prec_of[opts.cpu_forms[0]] if "cpu" in opts.targets else precision
+            q = (made.get(target) if form in (None, "u8s8") else None) or make(target, gprec, form or "u8s8")
+            desc = qz.describe(target, gprec, len(frames), base_spec.per_channel, form or "u8s8", opts.calibrate,
+                               fp32_convs=qz.float_convs(e["core"], gprec))
             set_metadata(q, {**md, "quantization": json.dumps(desc)})
             gkey, gname = bw.graph_key(target, form, size, imgsz)
             path = tmp / gname
@@ -274,7 +346,8 @@ def _graphs(model, opts: BuildOptions, calib_images, imgsz, tmp: Path, work: Pat
             full_check(path)
             if target == "tensorrt":
                 made_by["lint"] = pipeline.lint_tensorrt(q, opts.trt_version)
-                engines.append({"name": "tensorrt", "onnx": path.name, "explicit": True, "int8": True})
+                engines.append({"name": "tensorrt", "onnx": path.name, "explicit": True, "int8": True,
+                                "fp32_layers": desc.get("fp32_convs", [])})
             exact = target == "tensorrt" or form in exact_here
             stage = f"INT8 {target}" + ("" if form in (None, "u8s8") else f" {form}") + label
             grow = stages.add_graph(stage, path, input_format, opts.channels, model.names, params, gmacs,
@@ -282,8 +355,12 @@ def _graphs(model, opts: BuildOptions, calib_images, imgsz, tmp: Path, work: Pat
             graphs[gkey] = bw.graph_entry(
                 tmp, gkey, file=gname, target=target, size=size, form=form or "trt_s8s8",
                 isa=form_isa(form) if form else None, input_format=input_format, channels=opts.channels,
-                quantization=desc, fp32_layers=qz.fp32_layers(e["core"], precision), **accuracy(stages, grow))
+                quantization=desc, fp32_layers=qz.fp32_layers(e["core"], gprec), **accuracy(stages, grow))
+            if target == "tensorrt":
+                trt_convs = desc.get("fp32_convs", [])
         if main:
+            if "tensorrt" not in opts.targets:
+                trt_convs = qz.float_convs(e["core"], prec_of.get(opts.cpu_forms[0], precision))
             check_drop(stages, opts.max_drop)
             # TensorRT implicit-INT8 calibration cache for the FP32 graph, and onnxruntime's tables.
             ranges = qz.trt_cache_ranges(qz.load_ranges(cache), e["core"], precision)
@@ -293,7 +370,8 @@ def _graphs(model, opts: BuildOptions, calib_images, imgsz, tmp: Path, work: Pat
             files["tensorrt_calibration_cache"] = "tensorrt/fp32.calib"
             for name in ("calibration.json", "calibration.flatbuffers", "calibration.cache"):
                 files[f"ort_{name.replace('.', '_')}"] = f"tensorrt/ort/{name}"
-            engines.append({"name": "reference", "onnx": "fp32.onnx", "explicit": False, "int8": True, "calib": "tensorrt/fp32.calib"})
+            engines.append({"name": "reference", "onnx": "fp32.onnx", "explicit": False, "int8": True, "calib": "tensorrt/fp32.calib",
+                            "fp32_layers": trt_convs})
     if not opts.int8:
         engines.append({"name": "reference", "onnx": "fp32.onnx", "explicit": False, "int8": False})
     if len(rungs) > 1 or len(opts.cpu_forms) > 1:
@@ -340,6 +418,8 @@ def build(weights, out, opts: BuildOptions | None = None, *, command: str | None
         model.names = list(data.names)
     source_sha = sha256_file(weights)
     original_act = model.act
+    if opts.fp32_names:
+        _check_fp32_names(model, opts.fp32_names, imgsz)
 
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
     work = Path(tempfile.mkdtemp(prefix="edge-export-work-"))
@@ -435,6 +515,10 @@ def _settings(opts, prune_info, n_swapped, calib_info, int8_choice=None) -> dict
         if int8_choice:
             how = "measured" if int8_choice["search"] else "given"
             s["INT8 precision"] = f"first conv {int8_choice['first_conv']}, Detect convs {int8_choice['detect']} ({how})"
+            if int8_choice.get("fp32_layers"):
+                s["INT8 fp32 layers"] = ", ".join(int8_choice["fp32_layers"]) + " (--fp32-layers)"
+            for rec in int8_choice.get("fp32_layers_auto", []):
+                s[f"INT8 fp32 layers, cpu {rec['form']}"] = (", ".join(rec["layers"]) or "none") + f" (auto:{rec['points']:g})"
     return s
 
 

@@ -8,6 +8,7 @@ COMMANDS = {
     "verify": ("export.verify", "re-check a bundle's hashes and schema and run each graph"),
     "engine": ("export.engine", "build a TensorRT engine from a bundle (needs the tensorrt package)"),
     "device-check": ("export.devicecheck", "on the Jetson: engine, comparison with onnxruntime, mAP50, timing and rate plan, one report"),
+    "sensitivity": ("export.sensitivity", "per-layer INT8 sensitivity: each Conv left in float, ranked; the fewest to keep float"),
     "speed": ("export.speed", "side-by-side CPU latency of the export's graph variants (random weights)"),
 }
 

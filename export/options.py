@@ -56,6 +56,7 @@ class BuildOptions(BaseModel):
     int8_first_conv: Literal["auto", "int8", "fp32"] = "auto"
     int8_detect: Literal["auto", "int8", "int8-float-out", "fp32"] = "auto"
     int8_tolerance: float = 0.5
+    fp32_layers: str | None = None
     cpu_per_tensor: bool = False
     cpu_forms: list[str] = ["u8s8", "u8s8_rr"]
     image_input: bool = False
@@ -91,6 +92,35 @@ class BuildOptions(BaseModel):
         except ValueError as exc:
             raise OptionError("{calibrate} {text!r}: {why}", "calibrate", text=v, why=exc) from None
 
+    @field_validator("fp32_layers", mode="before")
+    @classmethod
+    def _fp32_layers(cls, v):
+        from export.sensitivity import parse_fp32_layers
+
+        try:
+            parsed = parse_fp32_layers(v)
+        except ValueError as exc:
+            raise OptionError("{fp32_layers} {why}", "fp32_layers", why=exc) from None
+        if parsed is None:
+            return None
+        return f"auto:{parsed:g}" if isinstance(parsed, float) else ",".join(parsed)
+
+    @property
+    def fp32_auto(self) -> float | None:
+        """``--fp32-layers auto:POINTS``: POINTS; else None."""
+        from export.sensitivity import parse_fp32_layers
+
+        v = parse_fp32_layers(self.fp32_layers)
+        return v if isinstance(v, float) else None
+
+    @property
+    def fp32_names(self) -> tuple[str, ...]:
+        """``--fp32-layers NAME,...``: the names; else ()."""
+        from export.sensitivity import parse_fp32_layers
+
+        v = parse_fp32_layers(self.fp32_layers)
+        return tuple(v) if isinstance(v, list) else ()
+
     @field_validator("targets", "cpu_forms", mode="before")
     @classmethod
     def _lists(cls, v):
@@ -121,6 +151,14 @@ class BuildOptions(BaseModel):
             raise OptionError("{calib} is only used with {int8}; add {int8} or drop {calib}", "calib", "int8")
         if self.calibrate != "minmax" and not self.int8:
             raise OptionError("{calibrate} is only used with {int8}; add {int8} or drop {calibrate}", "calibrate", "int8")
+        if self.fp32_layers and not self.int8:
+            raise OptionError("{fp32_layers} chooses INT8 layers to keep in float; add {int8}", "fp32_layers", "int8")
+        if self.fp32_auto is not None and not self.data:
+            raise OptionError("{fp32_layers} {v}: auto measures val mAP50; give {data} DATA.yaml or name the layers",
+                              "fp32_layers", "data", v=self.fp32_layers)
+        if self.fp32_auto is not None and "cpu" not in self.targets:
+            raise OptionError("{fp32_layers} {v}: auto measures the cpu graph; add cpu to {targets} or name the layers",
+                              "fp32_layers", "targets", v=self.fp32_layers)
         bad = [t for t in self.targets if t not in ("cpu", "tensorrt")]
         if bad or not self.targets:
             raise OptionError("{targets} {v!r}: give cpu, tensorrt or cpu,tensorrt", "targets", v=",".join(self.targets))
