@@ -198,6 +198,54 @@ def calibrators_block(results_dir: str | Path = RESULTS) -> str:
     return "\n".join(L) if L else "No calibrator measurement committed yet.\n"
 
 
+def sensitivity_block(results_dir: str | Path = RESULTS, rows: int = 12) -> str:
+    """Per machine: ``edge-export sensitivity``'s ranked table (the first ``rows`` of the ranking and
+    every layer whose mAP50 was measured), its ``--fp32-layers auto`` choice and that graph's latency
+    against all-INT8, from ``sensitivity.json`` (the command's own output, with its command)."""
+    L = []
+    for sp in sorted(Path(results_dir).glob("*/sensitivity.json")):
+        mid = sp.parent.name
+        r = json.loads(sp.read_text())
+        sc, sec = r["screen"], r["seconds"]
+        src = r["source"].get("bundle") or r["source"].get("weights")
+        L += [f"`{mid}`: `{r['command']}` on `{src}` (cpu {r['form']}, {r['evaluated_as']}, {r['imgsz'][0]}x{r['imgsz'][1]}, "
+              f"first conv {r['precision']['first_conv']}, Detect {r['precision']['detect']}): {sc['layers']} quantizable "
+              f"convolutions, screen on {sc['images']} calibration frames ({', '.join(sc['modes'])}); all-INT8 error "
+              f"{sc['all_int8_error']:.5f}; val mAP50 on {r['val_images']} images: FP32 {r['fp32_map50']:.4f}, all-INT8 "
+              f"{r['int8_map50']:.4f}. {sec['total']:.0f} s in all (screen {sec['screen_s']:.0f} s, mAP {sec['map_s']:.0f} s"
+              + (f", auto {sec['auto_s']:.0f} s" if "auto_s" in sec else "") + f"; load average at the end "
+              f"{r['load_average_at_end'][0]:.1f} on {r['cores']} cores). From `bench/results/{mid}/sensitivity.json`.", "",
+              "| rank | layer | error removed in float | error alone quantized | val mAP50 with it float | points vs all-INT8 |",
+              "|---:|---|---:|---:|---:|---:|"]
+        for row in r["rows"]:
+            if row["rank"] <= rows or "map50_float" in row:
+                L.append(f"| {row['rank']} | `{row['layer']}` | {_f(row.get('gain'), '.5f')} | {_f(row.get('alone_error'), '.5f')} | "
+                         f"{_f(row.get('map50_float'))} | {_f(row.get('map50_gain_points'), '+.2f')} |")
+        n_more = sum(1 for row in r["rows"] if row["rank"] > rows and "map50_float" not in row)
+        if n_more:
+            L.append(f"| | ({n_more} more in the file) | | | | |")
+        if (sp.parent / "sensitivity.png").exists():
+            L += ["", f"![per-layer sensitivity](../bench/results/{mid}/sensitivity.png)"]
+        a = r.get("auto")
+        if a:
+            L += ["", f"`--fp32-layers auto:{a['points']:g}`: {len(a['layers'])} layer(s) kept in float "
+                      f"({', '.join('`' + n + '`' for n in a['layers']) or 'none'}): val mAP50 {a['map50']:.4f} against FP32 "
+                      f"{r['fp32_map50']:.4f} ({'within' if a['met'] else 'NOT within'} {a['points']:g} points; "
+                      f"{len(a['trials'])} sets evaluated: " + "; ".join(
+                          f"{len(t['layers'])} float: {t['map50']:.4f}" for t in a["trials"]) + ")."]
+            lat = a.get("latency") or {}
+            if lat:
+                b = lat["all-INT8"]
+                L += ["", f"Latency, interleaved in one process ({next(iter(lat.values()))['runs']} runs each, "
+                          f"{r.get('threads', 2)} threads):", "",
+                      "| graph | median ms | min ms | CPU ms per run | median vs all-INT8 | CPU vs all-INT8 |",
+                      "|---|---:|---:|---:|---:|---:|"]
+                L += [f"| {k} | {v['median_ms']:.1f} | {v['min_ms']:.1f} | {v['cpu_ms']:.1f} | {v['median_ms'] / b['median_ms']:.2f}x | "
+                      f"{v['cpu_ms'] / b['cpu_ms']:.2f}x |" for k, v in lat.items()]
+        L.append("")
+    return "\n".join(L) if L else "No sensitivity measurement committed yet.\n"
+
+
 DOCS_BLOCKS = {"docs/daemon.md": lambda: {"jitter": jitter_block(load_jitter_results())},
-               "docs/export.md": lambda: {"calibrators": calibrators_block()}}
+               "docs/export.md": lambda: {"calibrators": calibrators_block(), "sensitivity": sensitivity_block()}}
 """The generated blocks of the docs, by file (relative to the repository)."""
