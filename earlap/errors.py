@@ -37,10 +37,35 @@ def flag(name: str) -> str:
     return "--" + name.replace("_", "-")
 
 
-def run_cli(main_fn, argv=None) -> int:
-    """Run ``main_fn(argv)`` and turn a :class:`UserError` into one line on stderr and exit 2."""
-    import sys
+class Terminated(KeyboardInterrupt):
+    """SIGTERM in a command's main thread (``kill``, a service manager, torchrun stopping its
+    workers): raised like Ctrl-C, so the command's ``finally`` blocks remove their temporary
+    folders and close what they opened instead of the process dying where it stood."""
 
+
+def _on_sigterm(signum, frame):
+    raise Terminated()
+
+
+def run_cli(main_fn, argv=None) -> int:
+    """Run ``main_fn(argv)`` and turn a :class:`UserError` into one line on stderr and exit 2.
+    SIGTERM unwinds like Ctrl-C (:class:`Terminated`, exit 143) unless the command installed its
+    own handler (the daemon's graceful stop does)."""
+    import signal
+    import sys
+    import threading
+
+    old = None
+    if threading.current_thread() is threading.main_thread() and signal.getsignal(signal.SIGTERM) is signal.SIG_DFL:
+        old = signal.signal(signal.SIGTERM, _on_sigterm)
+    try:
+        return _run(main_fn, argv, sys)
+    finally:
+        if old is not None:
+            signal.signal(signal.SIGTERM, old)
+
+
+def _run(main_fn, argv, sys) -> int:
     try:
         rc = main_fn(argv)
     except OptionError as exc:  # a library option's name, said as the command's flag
@@ -51,6 +76,9 @@ def run_cli(main_fn, argv=None) -> int:
         prog = sys.argv[0].rsplit("/", 1)[-1] if sys.argv else "edge"
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return 2
+    except Terminated:
+        print("terminated", file=sys.stderr)
+        return 143
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130

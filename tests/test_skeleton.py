@@ -60,3 +60,37 @@ def test_commands_answer_help(cmd):
     out = subprocess.run([str(exe), "--help"], capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
     assert "usage" in out.stdout
+
+
+def test_sigterm_unwinds_a_command_like_ctrl_c(tmp_path):
+    """earlap.errors.run_cli: SIGTERM runs the command's finally blocks (its temporary folders go)
+    and exits 143 with one line, instead of the process dying where it stood."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    marker = tmp_path / "cleaned"
+    ready = tmp_path / "ready"
+    code = (
+        "import sys, time, pathlib\n"
+        "from earlap.errors import run_cli\n"
+        "def main(argv):\n"
+        "    try:\n"
+        f"        pathlib.Path({str(ready)!r}).write_text('1')\n"
+        "        time.sleep(60)\n"
+        "    finally:\n"
+        f"        pathlib.Path({str(marker)!r}).write_text('1')\n"
+        "sys.exit(run_cli(main, []))\n"
+    )
+    p = subprocess.Popen([sys.executable, "-c", code], stderr=subprocess.PIPE, text=True)
+    try:
+        t_end = time.monotonic() + 60
+        while not ready.exists() and time.monotonic() < t_end:
+            time.sleep(0.05)
+        p.send_signal(signal.SIGTERM)
+        _, err = p.communicate(timeout=30)
+    finally:
+        p.kill()
+    assert p.returncode == 143 and marker.exists()
+    assert err.strip().splitlines()[-1] == "terminated"

@@ -134,7 +134,9 @@ def test_json_log_lines():
 
 def test_short_run_writes_a_sane_summary(kit, tmp_path):
     out = tmp_path / "out"
-    s = run_daemon(make(kit, tmp_path, rate={"extra": {"enabled": False}}), out, duration=3.0)
+    # 1 Hz: a budget of 170 ms per run of the fixture graph (a few ms when the machine is free), so
+    # the plan is feasible however busy the machine running the suite is
+    s = run_daemon(make(kit, tmp_path, rate={"hz": 1.0, "extra": {"enabled": False}}), out, duration=3.0)
 
     def refuse(name):  # NaN / Infinity are not JSON
         raise AssertionError(f"{name} in summary.json")
@@ -142,7 +144,7 @@ def test_short_run_writes_a_sane_summary(kit, tmp_path):
     on_disk = json.loads((out / "summary.json").read_text(), parse_constant=refuse)
     assert on_disk["schema"] == "earlap-run-summary" and on_disk["cameras"].keys() == set(CAMS)
     assert s["guarantee"] is True and s["plan"]["feasible"] and s["mode"] == "strict"
-    assert s["bar"] == {"min_rate_hz": 2.0, "max_gap_ms": 550.0}  # 1/hz + 10 %
+    assert s["bar"] == {"min_rate_hz": 1.0, "max_gap_ms": 1100.0}  # 1/hz + 10 %
     for c in CAMS:
         m = s["cameras"][c]
         assert m["inferences"] >= 2 and m["frames_received"] >= m["inferences"]
