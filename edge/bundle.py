@@ -66,6 +66,10 @@ class Accuracy(_Strict):
     # how the export host computed it: "fused" (onnxruntime's kernels, exact on that host) or
     # "qdq-reference" (Q/DQ evaluated as float arithmetic, what a host where the form is exact computes)
     evaluated_as: Literal["fused", "qdq-reference"] = "fused"
+    # a batch-N graph (edge-export build --graph-batch) is not evaluated again: the key of the
+    # batch-1 graph that was, and how far their per-image outputs were apart (relative to magnitude)
+    measured_on: str | None = None
+    per_image_max_rel_diff: float | None = Field(None, ge=0)
 
 
 class GraphEntry(FileEntry):

@@ -53,6 +53,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--ladder", default="", metavar="WxH,...",
                    help="also write the fp32 and cpu graphs at these smaller input sizes (rungs the daemon may choose "
                         "to hold its rate on a slower CPU), e.g. 960x576,640x384")
+    p.add_argument("--graph-batch", default="", metavar="N,...",
+                   help="also write every graph of every rung at these static batch sizes (e.g. 5: one run for five "
+                        "cameras; the daemon's batch plan runs it); the batch-1 graphs are always written. (--batch is "
+                        "the fine-tune's batch)")
     g = p.add_argument_group("pruning")
     mx = g.add_mutually_exclusive_group()
     mx.add_argument("--prune-size", type=float, metavar="R", help="remove this fraction of the parameters (e.g. 0.225)")
@@ -249,6 +253,64 @@ def _model_stages(model, opts: BuildOptions, data, work: Path, stages: StageTabl
     return model, prune_info, n_swapped
 
 
+def _batch_graphs(opts: BuildOptions, model, size, imgsz, rung_made, tmp: Path, work: Path, graphs: dict, engines: list,
+                  made_by: dict, ranges) -> None:
+    """``--graph-batch N``: every graph the rung made, again at static batch N, from a batch-N core
+    with the batch-1 ranges (the same tensor names: export.pipeline.calibrate). Not evaluated again:
+    each is run on N different frames against its batch-1 graph run N times (:func:`_same_per_image`)
+    and carries that graph's accuracy, saying so. The TensorRT one is linted and gets an engine line."""
+    if not opts.graph_batch:
+        return
+    sfx = bw.rung_suffix(size, imgsz)
+    for n in opts.graph_batch:
+        core_n = pipeline.core_file(model, work / f"core{sfx}-b{n}.onnx", size, batch=n, channels=opts.channels, opset=opts.opset)
+        for key1, spec, md in rung_made:
+            one = graphs[key1]
+            proto = pipeline.make_graph(spec, core_n, ranges, act=model.act)
+            set_metadata(proto, md or metadata(model, size, one["input_format"], opts.channels))
+            key, fname = f"{key1}_b{n}", one["file"][: -len(".onnx")] + f"_b{n}.onnx"
+            save_onnx(proto, tmp / fname)
+            full_check(tmp / fname)
+            diff = _same_per_image(tmp / one["file"], tmp / fname, n)
+            entry = bw.graph_entry(tmp, key, file=fname, target=one["target"], size=size, form=one.get("form"),
+                                   isa=one.get("isa"), input_format=one["input_format"], channels=one["channels"],
+                                   quantization=one.get("quantization"), fp32_layers=one.get("fp32_layers"))
+            entry["batch"] = n
+            if one.get("accuracy"):
+                entry["accuracy"] = {**one["accuracy"], "measured_on": key1, "per_image_max_rel_diff": diff}
+            if one.get("thresholds"):
+                entry["thresholds"] = dict(one["thresholds"])
+            graphs[key] = entry
+            if spec.target == "tensorrt":
+                lint = pipeline.lint_tensorrt(proto, opts.trt_version)  # raises on a violation; the record is the main graph's
+                made_by["lint"] = {**lint, **made_by["lint"], "also": sorted({*made_by["lint"].get("also", []), key})}
+                engines.append({"name": f"tensorrt_b{n}", "onnx": fname, "explicit": True, "int8": True,
+                                "fp32_layers": one.get("quantization", {}).get("fp32_convs", [])})
+            log.info("batch-%d graph %s: per-image outputs equal to %s's within %.2g", n, fname, one["file"], diff)
+
+
+def _same_per_image(one_path: Path, n_path: Path, n: int) -> float:
+    """The batch-``n`` graph on ``n`` different frames against the batch-1 graph on each: the largest
+    difference relative to the output's magnitude; raises when it is not a float32 rounding
+    difference (a batch graph that mixes images, or drops one)."""
+    from export.onnx_export import ort_session
+    from export.report import graph_input
+
+    s1, sn = ort_session(one_path, threads=1), ort_session(n_path, threads=1)
+    name, fmt, shape1 = graph_input(s1)
+    rng = np.random.default_rng(0)
+    shape = (n, *shape1[1:])
+    x = rng.integers(0, 256, shape, dtype=np.uint8) if fmt == "uint8_nhwc" else rng.random(shape, dtype=np.float32)
+    out_n = sn.run(None, {graph_input(sn)[0]: x})[0]
+    out_1 = np.concatenate([s1.run(None, {name: x[i : i + 1]})[0] for i in range(n)])
+    scale = max(1.0, float(np.abs(out_1).max()))
+    diff = float(np.abs(out_n.astype(np.float64) - out_1).max()) / scale
+    if not diff <= 1e-4:  # float32 kernels of another batch size differ by a few ulp, never by this
+        raise RuntimeError(f"{n_path.name}: batch-{n} outputs differ from {one_path.name}'s per image by {diff:.3g} of their "
+                           "magnitude; the batch graph is wrong")
+    return diff
+
+
 def _graphs(model, opts: BuildOptions, calib_images, imgsz, tmp: Path, work: Path, stages: StageTable, notes: list) -> dict:
     """The graphs, rung by rung (the main input size first): the FP32 graph (checked against torch),
     then with --int8 the ranges and each target's and form's graph (export.pipeline), each evaluated
@@ -280,9 +342,12 @@ def _graphs(model, opts: BuildOptions, calib_images, imgsz, tmp: Path, work: Pat
                                imgsz=size, checked=main)
         graphs[key] = bw.graph_entry(tmp, key, file=fname, target="reference", size=size, form="fp32",
                                      input_format=input_format, channels=opts.channels, **accuracy(stages, row))
+        # what this rung made, for its batch-N twins: (key, spec, metadata)
+        rung_made = [(key, dataclasses.replace(base_spec, target="fp32"), None)]
         if main:
             check_drop(stages, opts.max_drop)
         if not opts.int8:
+            _batch_graphs(opts, model, size, imgsz, rung_made, tmp, work, graphs, engines, made_by, None)
             continue
         frames, bad = load_letterboxed(calib_images, size)
         if main:
@@ -358,6 +423,9 @@ def _graphs(model, opts: BuildOptions, calib_images, imgsz, tmp: Path, work: Pat
                 quantization=desc, fp32_layers=qz.fp32_layers(e["core"], gprec), **accuracy(stages, grow))
             if target == "tensorrt":
                 trt_convs = desc.get("fp32_convs", [])
+            rung_made.append((gkey, dataclasses.replace(base_spec, target=target, cpu_form=form or "u8s8", precision=gprec),
+                              {**md, "quantization": json.dumps(desc)}))
+        _batch_graphs(opts, model, size, imgsz, rung_made, tmp, work, graphs, engines, made_by, cache)
         if main:
             if "tensorrt" not in opts.targets:
                 trt_convs = qz.float_convs(e["core"], prec_of.get(opts.cpu_forms[0], precision))
@@ -374,7 +442,7 @@ def _graphs(model, opts: BuildOptions, calib_images, imgsz, tmp: Path, work: Pat
                             "fp32_layers": trt_convs})
     if not opts.int8:
         engines.append({"name": "reference", "onnx": "fp32.onnx", "explicit": False, "int8": False})
-    if len(rungs) > 1 or len(opts.cpu_forms) > 1:
+    if len(rungs) > 1 or len(opts.cpu_forms) > 1 or opts.graph_batch:
         _share_weights(tmp, graphs, files, notes)
     trt.write_build_script(tmp / "tensorrt" / "build_engine.sh", engines, opts.workspace_mib)
     files["tensorrt_build_script"] = "tensorrt/build_engine.sh"

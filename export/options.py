@@ -33,6 +33,7 @@ class BuildOptions(BaseModel):
     nc: int | None = None
     imgsz: tuple[int, int] = DEFAULT_IMGSZ
     ladder: list[tuple[int, int]] = []
+    graph_batch: list[int] = []
     prune_size: float | None = None
     prune_macs: float | None = None
     round_to: int = 32
@@ -80,6 +81,23 @@ class BuildOptions(BaseModel):
                 except ValueError:
                     raise OptionError("{ladder} {text!r}: {item!r} is not WxH (e.g. 640x384)", "ladder", text=v, item=item) from None
             out.append(tuple(item))
+        return out
+
+    @field_validator("graph_batch", mode="before")
+    @classmethod
+    def _graph_batch(cls, v):
+        out = []
+        for item in _csv(v):
+            try:
+                n = int(item)
+            except (TypeError, ValueError):
+                raise OptionError("{graph_batch} {text!r}: {item!r} is not a whole number (e.g. 5)", "graph_batch",
+                                  text=v, item=item) from None
+            if n < 2:
+                raise OptionError("{graph_batch} {text!r}: {n} must be >= 2 (the batch-1 graphs are always written)",
+                                  "graph_batch", text=v, n=n)
+            if n not in out:
+                out.append(n)
         return out
 
     @field_validator("calibrate", mode="before")

@@ -229,8 +229,9 @@ def verify(root, images: str | None = None, threads: int = 2, image: str | None 
             geoms[(w, h)] = ([bx[0] for bx in boxes], [bx[1] for bx in boxes])
         frames, _ = geoms[(w, h)]
         n_rows = expected_rows(info.model.strides, na, w, h)
-        if g.target == "reference":
+        if g.target == "reference" and g.batch == 1:
             refs[(w, h)] = key
+        bn = g.batch
         path = b.path(g)
         md = read_metadata(onnx.load(str(path), load_external_data=False))
         problems = []
@@ -244,20 +245,23 @@ def verify(root, images: str | None = None, threads: int = 2, image: str | None 
             and g.form not in exact_here
         sess = ort_session(path, threads=threads, optimization="disable" if reference_mode else "all")
         inp = sess.get_inputs()[0]
-        want = [1, h, w, 3] if g.input_format == "uint8_nhwc" else [1, 3, h, w]
+        want = [bn, h, w, 3] if g.input_format == "uint8_nhwc" else [bn, 3, h, w]
         if list(inp.shape) != want or inp.name != g.input_name:
             problems.append(f"input {inp.name} {inp.shape}, expected {g.input_name} {want}")
         ys = []
         if not problems:
-            for fr in frames:
-                y = sess.run(None, {INPUT_NAME: to_graph_input(fr[None], g.input_format, g.channels)})[0]
-                if list(y.shape) != [1, n_rows, nc + 5]:
-                    problems.append(f"output shape {list(y.shape)}, expected [1, {n_rows}, {nc + 5}]")
+            for i in range(0, len(frames), bn):  # a batch-N graph: N frames per run, the last run padded
+                chunk = list(frames[i : i + bn])
+                used = len(chunk)
+                chunk += [chunk[-1]] * (bn - used)
+                y = sess.run(None, {INPUT_NAME: to_graph_input(np.stack(chunk), g.input_format, g.channels)})[0]
+                if list(y.shape) != [bn, n_rows, nc + 5]:
+                    problems.append(f"output shape {list(y.shape)}, expected [{bn}, {n_rows}, {nc + 5}]")
                     break
                 if not np.all(np.isfinite(y)):
                     problems.append("output has non-finite values")
                     break
-                ys.append(y[0])
+                ys.extend(y[:used])
         if problems:
             ok = False
             lines.append(f"  {key:12s} {g.file}: FAIL: " + "; ".join(problems))
@@ -265,7 +269,7 @@ def verify(root, images: str | None = None, threads: int = 2, image: str | None 
             outs[key] = ys
             note = " (run as its Q/DQ reference: not exact on this CPU)" if reference_mode else ""
             lines.append(f"  {key:12s} {g.file}: {g.form or g.precision} {g.input_format} {g.channels}: runs on "
-                         f"{len(ys)} frame(s), output [1, {n_rows}, {nc + 5}]{note}")
+                         f"{len(ys)} frame(s), output [{bn}, {n_rows}, {nc + 5}]{note}")
     if not with_objects:
         return ok, lines
     for key, ys in outs.items():

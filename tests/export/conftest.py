@@ -65,7 +65,7 @@ def tiny_ckpt(tmp_path_factory) -> Path:
 @pytest.fixture(scope="session")
 def tiny_bundle(tmp_path_factory, tiny_ckpt, tiny_data) -> Path:
     """The full chain on the tiny model: prune, ReLU, 1-epoch fine-tunes, INT8 both targets (cpu in two
-    forms), image input, a ladder of two sizes."""
+    forms), image input, a ladder of two sizes, every graph also at static batch 2."""
     from export.cli import main
 
     out = tmp_path_factory.mktemp("bundles") / "tiny"
@@ -74,7 +74,7 @@ def tiny_bundle(tmp_path_factory, tiny_ckpt, tiny_data) -> Path:
         "build", str(tiny_ckpt), "--out", str(out), "--imgsz", *map(str, TINY_IMGSZ),
         "--prune-size", "0.2", "--round-to", "8", "--relu", "--data", str(tiny_data), "--epochs", "1", "--batch", "4",
         "--int8", "--calib", str(tiny_data), "--calib-images", "4", "--image-input", "--channels", "bgr",
-        "--latency-runs", "2", "--save-checkpoint", "--ladder", "160x96",
+        "--latency-runs", "2", "--save-checkpoint", "--ladder", "160x96", "--graph-batch", "2",
     ])
     assert rc == 0
     return out

@@ -22,15 +22,16 @@ from export.onnx_export import ort_session, read_metadata, to_graph_input
 def test_tiny_bundle_contents(tiny_bundle, tiny_ckpt):
     b = load_bundle(tiny_bundle, verify=True)
     info = b.info
-    assert set(info.graphs) == {"reference", "cpu", "cpu_u8s8_rr", "tensorrt",
-                                "reference_160x96", "cpu_160x96", "cpu_u8s8_rr_160x96"}
+    one = {"reference", "cpu", "cpu_u8s8_rr", "tensorrt", "reference_160x96", "cpu_160x96", "cpu_u8s8_rr_160x96"}
+    assert set(info.graphs) == one | {f"{k}_b2" for k in one}  # --graph-batch 2: each again at batch 2
     assert b.rungs() == [(320, 192), (160, 96)]
     for key, g in info.graphs.items():
         assert g.input_format == "uint8_nhwc" and g.channels == "bgr" and (tiny_bundle / g.file).is_file()
         md = read_metadata(onnx.load(str(tiny_bundle / g.file), load_external_data=False))
         assert json.loads(md["names"]) == info.model.names == ["box", "disc"]
         assert g.accuracy is not None and g.accuracy.split == "val" and set(g.thresholds) <= set(info.model.names)
-        assert b.size(g) == ((160, 96) if key.endswith("_160x96") else (320, 192))
+        assert b.size(g) == ((160, 96) if "_160x96" in key else (320, 192))
+        assert g.batch == (2 if key.endswith("_b2") else 1)
     assert info.graphs["cpu"].precision == "int8" and info.graphs["cpu"].quantization["form"] == "U8S8"
     assert (info.graphs["cpu"].form, info.graphs["cpu_u8s8_rr"].form, info.graphs["tensorrt"].form) == ("u8s8", "u8s8_rr", "trt_s8s8")
     assert "avx2" in info.graphs["cpu_u8s8_rr"].isa and "avx2" not in info.graphs["cpu"].isa
@@ -38,8 +39,8 @@ def test_tiny_bundle_contents(tiny_bundle, tiny_ckpt):
     assert info.selection.max_drop_points == 0.5
     # the cpu and reference graphs keep their weights once, in weights.bin (external data); tensorrt is self-contained
     assert info.files["weights"].file == "weights.bin"
-    total = sum((tiny_bundle / g.file).stat().st_size for g in info.graphs.values() if g.target != "tensorrt")
-    assert total < 0.2 * (tiny_bundle / "weights.bin").stat().st_size
+    sizes = [(tiny_bundle / g.file).stat().st_size for g in info.graphs.values() if g.target != "tensorrt"]
+    assert max(sizes) < 0.05 * (tiny_bundle / "weights.bin").stat().st_size  # structure only: the weights are shared
     assert (tiny_bundle / "int8_tensorrt.onnx").stat().st_size > (tiny_bundle / "weights.bin").stat().st_size / 4
     assert info.graphs["tensorrt"].quantization["activations"].startswith("int8 symmetric")
     assert any("decode" in s for s in info.graphs["tensorrt"].fp32_layers)
@@ -68,10 +69,11 @@ def test_tiny_bundle_graphs_lint_and_verify(tiny_bundle, capsys):
     capsys.readouterr()
     assert main(["verify", str(tiny_bundle)]) == 0
     out = capsys.readouterr().out
-    assert "sha256 ok" in out and "verify: ok" in out and out.count(": runs on 4 frame(s)") == 7
-    # each graph against its rung's fp32 graph (the 1-epoch tiny model is barely confident: the matching
-    # itself is tested on the demo bundle's real detections in tests/export/test_verify.py)
-    assert out.count(" vs reference:") == 3 and out.count(" vs reference_160x96:") == 2
+    assert "sha256 ok" in out and "verify: ok" in out and out.count(": runs on 4 frame(s)") == 14
+    assert out.count("output [2, ") == 7  # the batch-2 graphs, two frames per run
+    # each graph against its rung's batch-1 fp32 graph (the 1-epoch tiny model is barely confident: the
+    # matching itself is tested on the demo bundle's real detections in tests/export/test_verify.py)
+    assert out.count(" vs reference:") == 7 and out.count(" vs reference_160x96:") == 5
 
 
 def test_fp32_graph_is_the_final_model(tiny_bundle):
@@ -128,6 +130,9 @@ def test_plain_build_is_the_model_as_it_is(tiny_ckpt, tmp_path):
     (["--epochs", "2", "--relu"], "give --data"),
     (["--targets", "gpu", "--int8", "--calib", "X"], "--targets"),
     (["--max-drop", "1"], "give --data"),
+    (["--graph-batch", "1"], "--graph-batch '1': 1 must be >= 2"),
+    (["--graph-batch", "0"], "--graph-batch '0': 0 must be >= 2"),
+    (["--graph-batch", "5,x"], "--graph-batch '5,x': 'x' is not a whole number"),
 ])
 def test_bad_flag_combinations_fail_before_work(tiny_ckpt, tmp_path, capsys, extra, message):
     out = tmp_path / "b"
@@ -204,3 +209,40 @@ def test_max_drop_fails_loudly():
     with pytest.raises(UserError, match=r"stage .INT8 cpu. has mAP50 0.7800, 2.00 points below the original.s 0.8000 \(--max-drop 1\)"):
         check_drop(st, 1.0)
     check_drop(st, 2.5)
+
+
+def test_graph_batch_graphs_compute_what_their_batch_1_graphs_compute(tiny_bundle):
+    """--graph-batch 2: each graph again at static batch 2, of the same form and labels, its accuracy
+    its batch-1 graph's (said so), per-image detections equal through edge.detector; the TensorRT
+    one linted and in the build script; its weights shared in weights.bin."""
+    from edge.detector import Detector
+    from export.lint import lint_model
+
+    b = load_bundle(tiny_bundle, verify=True)
+    for key, g in b.info.graphs.items():
+        if g.batch != 2:
+            continue
+        g1 = b.info.graphs[key[: -len("_b2")]]
+        assert (g.target, g.form, g.isa, g.precision, b.size(g)) == (g1.target, g1.form, g1.isa, g1.precision, b.size(g1))
+        assert g.accuracy.map50 == g1.accuracy.map50 and g.accuracy.measured_on == key[: -len("_b2")]
+        assert 0 <= g.accuracy.per_image_max_rel_diff <= 1e-4 and g1.accuracy.measured_on is None
+        proto = onnx.load(str(tiny_bundle / g.file), load_external_data=False)
+        assert proto.graph.input[0].type.tensor_type.shape.dim[0].dim_value == 2
+        if g.target != "tensorrt":  # sharing weights.bin with the batch-1 graphs: a small file
+            assert (tiny_bundle / g.file).stat().st_size < 0.2 * (tiny_bundle / "weights.bin").stat().st_size
+    assert lint_model(onnx.load(str(tiny_bundle / "int8_tensorrt_b2.onnx")), trt_version="8.5") == []
+    assert "int8_tensorrt_b2.onnx" in (tiny_bundle / "tensorrt" / "build_engine.sh").read_text()
+    rng = np.random.default_rng(3)
+    frames = [rng.integers(0, 256, (200, 320, 3), dtype=np.uint8) for _ in range(3)]  # 3: the last run padded
+    for key in ("cpu_u8s8_rr", "reference_160x96"):
+        one = Detector(tiny_bundle, graph=key, threads=1, thresholds=0.001)
+        two = Detector(tiny_bundle, graph=f"{key}_b2", threads=1, thresholds=0.001)
+        try:
+            assert two.batch == 2
+            for d1, d2 in zip([one([f])[0] for f in frames], two(frames)):
+                assert len(d1) == len(d2)
+                np.testing.assert_allclose(d2.boxes, d1.boxes, atol=1e-3)
+                np.testing.assert_allclose(d2.scores, d1.scores, atol=1e-5)
+        finally:
+            one.close()
+            two.close()
