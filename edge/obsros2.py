@@ -261,5 +261,11 @@ class RosObservationReceiver:
             self._q.clear()
         return out
 
-    def close(self) -> None:
+    def close(self, linger_s: float = 1.0) -> None:
+        """Release the node; after messages were received, ``linger_s`` first, so the reliable
+        reader acknowledges the last of them (the end message) before its participant goes: the
+        detector's wait for acknowledgement otherwise ran into its timeout (end_delivered false)
+        when the mapper stopped at once on the end message."""
+        if self.stats["messages"] and linger_s > 0 and not self.ros.closed:
+            time.sleep(linger_s)
         self.ros.close()

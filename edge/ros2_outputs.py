@@ -185,14 +185,17 @@ class Ros2Outputs:
         node = self.ros.node
         self.node_fqn, self.domain_id = node.get_fully_qualified_name(), self.ros.context.get_domain_id()
         qos = qos_profile(cfg.qos, cfg.depth)
+        # the map (markers, report headers) latched: RViz started after the daemon, or a subscriber
+        # whose discovery completes after the first commit, still gets the last `depth` of them
+        latched = qos_profile(cfg.qos, cfg.depth, latched=True)
         self._pub = {}
         try:
             if cfg.markers:
                 from visualization_msgs.msg import MarkerArray
 
-                self._pub["markers"] = node.create_publisher(MarkerArray, cfg.markers, qos)
+                self._pub["markers"] = node.create_publisher(MarkerArray, cfg.markers, latched)
             if cfg.reports:
-                self._pub["reports"] = node.create_publisher(String, cfg.reports, qos)
+                self._pub["reports"] = node.create_publisher(String, cfg.reports, latched)
             if cfg.diagnostics:
                 from diagnostic_msgs.msg import DiagnosticArray
 

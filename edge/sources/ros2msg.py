@@ -48,13 +48,16 @@ def import_rclpy(where: str):
     return rclpy
 
 
-def qos_profile(kind: str, depth: int):
-    """The rclpy QoSProfile of a ``qos`` name (keep-last ``depth``, volatile)."""
+def qos_profile(kind: str, depth: int, latched: bool = False):
+    """The rclpy QoSProfile of a ``qos`` name (keep-last ``depth``; volatile, or with ``latched`` and
+    reliable transient local: a subscriber that joins later, or whose discovery completes after the
+    first messages, gets the last ``depth`` of them)."""
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
     rel = {"sensor_data": ReliabilityPolicy.BEST_EFFORT, "reliable": ReliabilityPolicy.RELIABLE}[kind]
+    durable = latched and kind == "reliable"
     return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=int(depth), reliability=rel,
-                      durability=DurabilityPolicy.VOLATILE)
+                      durability=DurabilityPolicy.TRANSIENT_LOCAL if durable else DurabilityPolicy.VOLATILE)
 
 
 class RosNode:

@@ -551,11 +551,16 @@ def _outputs_listener(domain: int):
     from std_msgs.msg import String
     from visualization_msgs.msg import MarkerArray
 
+    from edge.sources.ros2msg import qos_profile
+
     ros = RosNode("earlap_test_listener", "", domain, "test")
     rec = {"markers": [], "reports": [], "diagnostics": [], "detections": []}
     for key, cls, topic in (("markers", MarkerArray, "/earlap/objects"), ("reports", String, "/earlap/reports"),
                             ("diagnostics", DiagnosticArray, "/diagnostics"), ("detections", String, "/earlap/detections")):
-        ros.node.create_subscription(cls, topic, lambda m, k=key: rec[k].append((time.monotonic(), m)), 50)
+        # the map topics are latched (transient local): this listener gets every report even when its
+        # discovery of the daemon's publisher completes after the first commit (it did on a fast machine)
+        qos = qos_profile("reliable", 50, latched=key in ("markers", "reports"))
+        ros.node.create_subscription(cls, topic, lambda m, k=key: rec[k].append((time.monotonic(), m)), qos)
     return ros, rec
 
 
