@@ -395,7 +395,8 @@ def test_a_run_that_gets_slower_steps_down_the_ladder_and_says_so(kit, tmp_path)
     to what. The allowed run time is set below any run after the plan, so every block is slow."""
     d, rig, _, cache = kit
     bundle = fixture_bundle(tmp_path, ladder=[(160, 96)], name="ladder")
-    cfg_path = make(kit, tmp_path, bundle=bundle, rate={"extra": {"enabled": False}, "step_down_window": 5,
+    # 1 Hz: a strict plan the fixture graph fits however busy the machine (as the summary test)
+    cfg_path = make(kit, tmp_path, bundle=bundle, rate={"hz": 1.0, "extra": {"enabled": False}, "step_down_window": 5,
                                                         "step_down_strikes": 1})
     cfg = load_config(cfg_path)
     lines = []
@@ -424,7 +425,7 @@ def test_the_batch_plan_runs_a_batch_graph_when_the_bundle_has_one(kit, tmp_path
     batch-5 graph (one run per period); extra slots and round robin keep the batch-1 graph."""
     bundle = fixture_bundle(tmp_path, batches=(5,), name="batched")
     lines = []
-    cfg_path = make(kit, tmp_path, bundle=bundle, rate={"plan": "batch", "extra": {"enabled": False}})
+    cfg_path = make(kit, tmp_path, bundle=bundle, rate={"hz": 1.0, "plan": "batch", "extra": {"enabled": False}})
     cfg = load_config(cfg_path)
     dm = Daemon(cfg, cfg_path.parent, tmp_path / "out", duration_s=3.0, config_path=str(cfg_path), progress=False,
                 install_signals=False)
@@ -444,7 +445,7 @@ def test_the_batch_plan_runs_a_batch_graph_when_the_bundle_has_one(kit, tmp_path
 
 def test_round_robin_closes_the_batch_graph(kit, tmp_path):
     bundle = fixture_bundle(tmp_path, batches=(5,), name="batched-rr")
-    cfg_path = make(kit, tmp_path, bundle=bundle, rate={"plan": "round_robin"})
+    cfg_path = make(kit, tmp_path, bundle=bundle, rate={"hz": 1.0, "plan": "round_robin"})
     dm = Daemon(load_config(cfg_path), cfg_path.parent, tmp_path / "out", duration_s=1.0, config_path=str(cfg_path),
                 progress=False, install_signals=False)
     dm.open()
