@@ -52,20 +52,21 @@ def run_cli(main_fn, argv=None) -> int:
     SIGTERM unwinds like Ctrl-C (:class:`Terminated`, exit 143) unless the command installed its
     own handler (the daemon's graceful stop does)."""
     import signal
-    import sys
     import threading
 
     old = None
     if threading.current_thread() is threading.main_thread() and signal.getsignal(signal.SIGTERM) is signal.SIG_DFL:
         old = signal.signal(signal.SIGTERM, _on_sigterm)
     try:
-        return _run(main_fn, argv, sys)
+        return _run(main_fn, argv)
     finally:
         if old is not None:
             signal.signal(signal.SIGTERM, old)
 
 
-def _run(main_fn, argv, sys) -> int:
+def _run(main_fn, argv) -> int:
+    import sys
+
     try:
         rc = main_fn(argv)
     except OptionError as exc:  # a library option's name, said as the command's flag

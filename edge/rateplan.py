@@ -10,8 +10,8 @@ the top rung are printed and returned for the run summary (docs/daemon.md, "Choo
 
 The measurement runs under the load the run will add to it (:class:`IntakeLoad`, ``rate.intake_load``):
 on a 2-core computer the 2-thread inference stretches whenever the camera threads take a core, so
-a latency measured on an idle machine promises more than the run can keep (measured: docs/daemon.md,
-"Measuring under the intake's load").
+a latency measured on an idle machine promises more than the run can keep (docs/daemon.md,
+"Measured under the intake's load").
 """
 
 from __future__ import annotations
@@ -124,8 +124,8 @@ class IntakeLoad:
     runtime itself will do per frame, not a driver's or a simulator's cost.
 
     ``cameras``: ``(width, height, layout, rate_hz)`` per camera, layout ``bgr`` or ``gray`` (the Y plane
-    of an NV12 camera is what is scored). ``stats`` after exit: frames scored per camera and the
-    seconds the load ran."""
+    of an NV12 camera is what is scored). After exit, ``scored``: frames scored per camera,
+    ``seconds``: how long the load ran."""
 
     def __init__(self, cameras: list[tuple[int, int, str, float]], sharpness: str = "fast", nice: int = 10):
         for w, h, layout, hz in cameras:
@@ -157,12 +157,12 @@ class IntakeLoad:
                 due = time.monotonic()
 
     def __enter__(self) -> "IntakeLoad":
+        import cv2
+
         rng = np.random.default_rng(1)
         for i, (w, h, layout, hz) in enumerate(self.cameras):
             shape = (h, w, 3) if layout == "bgr" else (h, w)
             small = rng.integers(0, 256, (max(h // 16, 2), max(w // 16, 2)) + shape[2:], dtype=np.uint8)
-            import cv2
-
             image = np.ascontiguousarray(cv2.resize(small, (w, h)).reshape(shape))
             t = threading.Thread(target=self._pump, args=(i, image, layout, float(hz)), name=f"intake-load:{i}", daemon=True)
             self._threads.append(t)
@@ -264,7 +264,7 @@ def choose_rung(rungs, first_detector, make_detector: Callable, frames: list, ra
 def _choose(rungs, first_detector, make_detector, frames, rate_cfg, mode, pinned, echo, n, make_batch) -> RungChoice:
     tried = []
     chosen = None
-    det = bdet = first_detector
+    det, bdet = first_detector, None
     try:
         for i, (size, _) in enumerate(rungs):
             bdet = None
