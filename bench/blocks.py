@@ -5,6 +5,8 @@
 * ``demo``: one row per machine that ran the daemon demo, from ``bench/results/*/demo.json``
   (written by ``edge-bench demo``): the rung the plan chose and what it cost in mAP50, the rate
   and largest gap per camera, the guarantee;
+* ``accuracy``: the export chain's stages with and without distillation, on the test split, from
+  ``bench/results/*/distill_study.json`` (``tools/distill_study.py``);
 * ``jitter`` (docs/daemon.md): per machine, ``bench/results/*/jitter.json`` (``edge-bench jitter``):
   the f3 solver and scheduling headroom variants, their run-time distribution and largest gaps.
 
@@ -151,6 +153,67 @@ def jitter_block(results: list[dict]) -> str:
     return "\n".join(L) + "\n"
 
 
+def load_distill_studies(results_dir: str | Path = RESULTS) -> list[dict]:
+    return _load_results("distill_study.json", "earlap-distill-study", "python tools/distill_study.py", results_dir)
+
+
+_STUDY_ROWS = ("original", "pruned + fine-tune", "ReLU + fine-tune", "FP32 ONNX")
+
+
+def accuracy_block(studies: list[dict]) -> str:
+    """Per study (``tools/distill_study.py``): the stages of the export chain on the test split, distilled
+    fine-tunes beside labels-only ones, and what each fine-tune epoch recovered on val."""
+    if not studies:
+        return "No distillation study committed yet (`python tools/distill_study.py`, then `edge-bench readme`).\n"
+    L = []
+    for d in sorted(studies, key=lambda d: d["created_utc"], reverse=True):
+        mid, o = d["_machine_id"], d["options"]
+        vs = d["variants"]
+        n_test = next((r["test"]["images"] for r in vs[0]["stages"] if r.get("test")), None)
+        L += [f"Generated from `bench/results/{mid}/distill_study.json` (`{d['command']}`, then `edge-bench readme`), "
+              f"{d['created_utc'][:10]}: `{d['weights']}` through `edge-export build` twice with the same options, seed "
+              f"and data, the recovery fine-tunes distilled from the unpruned SiLU original or trained on the labels "
+              f"alone ({o['epochs']} epoch(s) per stage, batch {o['batch']}"
+              + (f", crops {o['crop'][0]}x{o['crop'][1]}" if o.get("crop") else "") + f", seed {o['seed']}, amp {o['amp']}; "
+              f"pruning -{100 * o['prune_size']:.1f} % of the parameters; MinMax INT8 over {o['calib_images']} train frames). "
+              f"mAP on the test split ({n_test} frames rendered in worlds of their own; reporting only: the builds "
+              f"chose their checkpoints, thresholds and INT8 precision on the first {o['val_images']} val frames) at "
+              f"{o['imgsz'][0]}x{o['imgsz'][1]}. Builds took "
+              + " and ".join(f"{v['build_seconds']:.0f} s" for v in vs if v.get("build_seconds")) + ".", ""]
+        head = "| stage |" + "".join(f" {v['name']}: test mAP50 | mAP50-95 | vs original, points |" for v in vs)
+        L += [head, "|---|" + "---:|---:|---:|" * len(vs)]
+        by = [{r["stage"]: r for r in v["stages"]} for v in vs]
+        names = [r["stage"] for r in vs[0]["stages"]
+                 if r["stage"] in _STUDY_ROWS or r["stage"].startswith("INT8 ")]
+        for name in names:
+            cells = []
+            for b in by:
+                r, ref = b.get(name), b.get("original")
+                t = (r or {}).get("test") or {}
+                base = (ref or {}).get("test") or {}
+                delta = (100.0 * (t["map50"] - base["map50"]) if t.get("map50") is not None and base.get("map50") is not None
+                         and name != "original" else None)
+                cells.append(f" {_f(t.get('map50'))} | {_f(t.get('map50_95'))} | {_f(delta, '+.2f', '')} |")
+            label = "original (SiLU)" if name == "original" else name
+            L.append(f"| {label} |" + "".join(cells))
+        L += ["", f"What each recovery fine-tune epoch recovered (val mAP50, first {o['val_images']} frames; \"before\": "
+                  "the model the fine-tune started from):", ""]
+        n_ep = max((len(r["finetune"]["epochs"]) for v in vs for r in v["stages"] if r.get("finetune")), default=0)
+        L += ["| fine-tune | variant | before |" + "".join(f" epoch {i + 1} |" for i in range(n_ep)) + " kept (best) |",
+              "|---|---|---:|" + "---:|" * (n_ep + 1)]
+        for stage, start in (("pruned + fine-tune", "pruned"), ("ReLU + fine-tune", "ReLU")):
+            for v, b in zip(vs, by):
+                r = b.get(stage)
+                if not r or not r.get("finetune"):
+                    continue
+                eps = r["finetune"]["epochs"]
+                L.append(f"| {stage} | {v['name']} | {_f((b.get(start) or {}).get('val', {}).get('map50'))} |"
+                         + "".join(f" {_f(e.get('val_map50'))} |" for e in eps)
+                         + "".join(" |" for _ in range(n_ep - len(eps))) + f" epoch {r['finetune']['best_epoch']} |")
+        L.append("")
+    return "\n".join(L)
+
+
 def update_blocks(readme: str | Path, blocks: dict[str, str]) -> bool:
     """Rewrite the named blocks of ``readme`` that it has markers for, atomically; True if it changed."""
     from earlap.atomic import atomic_write_text
@@ -170,7 +233,8 @@ def update_blocks(readme: str | Path, blocks: dict[str, str]) -> bool:
 def readme_blocks(readme: str | Path = ROOT / "README.md") -> dict[str, str]:
     """Every generated block of the project README, from the committed files."""
     rel = Path(readme).resolve().parent
-    return {"ladder": ladder_block(DEMO_BUNDLE, rel), "demo": demo_block(load_demo_results())}
+    return {"ladder": ladder_block(DEMO_BUNDLE, rel), "demo": demo_block(load_demo_results()),
+            "accuracy": accuracy_block(load_distill_studies())}
 
 
 def calibrators_block(results_dir: str | Path = RESULTS) -> str:

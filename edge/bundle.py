@@ -92,6 +92,9 @@ class GraphEntry(FileEntry):
     form: Form | None = None  # numeric form: fp32, an INT8 cpu form (edge.isa.INT8_FORMS), trt_s8s8
     isa: list[IsaName] = Field(default_factory=list)  # instruction sets this graph is right for; [] any
     accuracy: Accuracy | None = None
+    # the same graph on a split of its own (edge-export build --report-split: test), for reporting
+    # only: nothing on the robot reads it, the choices above are made on ``accuracy`` (val)
+    report: Accuracy | None = None
     thresholds: dict[str, float] = Field(default_factory=dict)  # per-class t_l for this graph; {} the bundle's
 
     @model_validator(mode="after")

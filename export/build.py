@@ -83,6 +83,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="fine-tune mixed precision: auto (as edge-models train's: fp16 on CUDA), off, fp16 (CUDA), "
                         "bf16 (AVX512-BF16/AMX CPUs)")
     t.add_argument("--val-images", type=int, metavar="N", help="evaluate on the first N val images only")
+    t.add_argument("--report-split", default="auto", metavar="SPLIT",
+                   help="also evaluate every stage and graph on this split, for reporting only (nothing is chosen on it): "
+                        "auto (test when the dataset has one; default), none, or a split name of the dataset other than "
+                        "train and val")
+    t.add_argument("--report-images", type=int, metavar="N", help="report on the first N images of that split only (default all)")
     t.add_argument("--max-drop", type=float, metavar="POINTS", help="fail if a deliverable stage's mAP50 is more than POINTS (x100) below the original's")
     q = p.add_argument_group("INT8")
     q.add_argument("--int8", action="store_true", help="also write INT8 graphs (MinMax calibration unless --calibrate)")
@@ -138,14 +143,24 @@ def check_inputs(out: Path, opts: BuildOptions) -> dict:
     amp = resolve_amp(opts.amp, device) or "off"
     if opts.channels == "bgr" and not opts.image_input:
         log.info("channels bgr without image_input: the float graphs take BGR planes")
-    data = None
+    data, report = None, None
     if opts.data:
         data = load_data_config(opts.data)
         data.images("val")
         if opts.epochs:
             data.images("train")
+        report = opts.report_split
+        if report == "auto":
+            report = "test" if "test" in data.splits else None
+        elif report == "none":
+            report = None
+        if report is not None:
+            if report not in data.splits:
+                raise OptionError("{report_split} " + f"{report}: {opts.data} has no such split (it has "
+                                  f"{', '.join(data.splits)})", "report_split")
+            data.images(report)
     calib = list_calibration_images(opts.calib, opts.calib_images) if opts.int8 else None
-    return {"data": data, "calib": calib, "device": str(device), "amp": amp}
+    return {"data": data, "calib": calib, "device": str(device), "amp": amp, "report_split": report}
 
 
 # --------------------------------------------------------------------------------------------------
@@ -241,9 +256,12 @@ def _model_stages(model, opts: BuildOptions, data, work: Path, stages: StageTabl
     """The torch stages, a row each: pruning (+ fine-tune), the swap (+ fine-tune); the --max-drop
     gate after each; the fine-tunes on ``device`` with ``amp``. Returns (model, pruning record, modules swapped)."""
     def tune(m, tag):
-        return pipeline.finetune(m, data, imgsz=opts.imgsz, epochs=opts.epochs, work=work, tag=tag, batch=opts.batch,
-                                 crop=opts.crop, workers=opts.workers, seed=opts.seed, val_images=opts.val_images,
-                                 lr0=opts.lr0, teacher=teacher, distill_weight=opts.distill_weight, device=device, amp=amp)
+        rec: dict = {}
+        m = pipeline.finetune(m, data, imgsz=opts.imgsz, epochs=opts.epochs, work=work, tag=tag, batch=opts.batch,
+                              crop=opts.crop, workers=opts.workers, seed=opts.seed, val_images=opts.val_images,
+                              lr0=opts.lr0, teacher=teacher, distill_weight=opts.distill_weight, device=device, amp=amp,
+                              record=rec)
+        return m, rec
 
     stages.add_torch("original", model, checked=False)
     prune_info = None
@@ -252,21 +270,21 @@ def _model_stages(model, opts: BuildOptions, data, work: Path, stages: StageTabl
         prune_info = res.as_dict()
         prune_info["channels"] = res.channels
         model = res.model
-        stages.add_torch("pruned", model, checked=not opts.epochs and not opts.relu)
+        stages.add_torch("pruned", model, checked=not opts.epochs and not opts.relu, report=not opts.epochs)
         if res.achieved - res.target > 0.02:
             notes.append(f"pruning removed {res.achieved:.1%} of the {res.by} for a target of {res.target:.1%}: "
                          f"with round_to {opts.round_to} the steps are coarse on this model")
         if opts.epochs:
-            model = tune(model, "pruning")
-            stages.add_torch("pruned + fine-tune", model, checked=not opts.relu)
+            model, rec = tune(model, "pruning")
+            stages.add_torch("pruned + fine-tune", model, checked=not opts.relu, finetune=rec)
         check_drop(stages, opts.max_drop)
     n_swapped = 0
     if opts.relu:
         model, n_swapped = pipeline.swap(model)
-        stages.add_torch("ReLU", model, checked=not opts.epochs)
+        stages.add_torch("ReLU", model, checked=not opts.epochs, report=not opts.epochs)
         if opts.epochs:
-            model = tune(model, "relu")
-            stages.add_torch("ReLU + fine-tune", model, checked=True)
+            model, rec = tune(model, "relu")
+            stages.add_torch("ReLU + fine-tune", model, checked=True, finetune=rec)
         check_drop(stages, opts.max_drop)
     return model, prune_info, n_swapped
 
@@ -298,6 +316,8 @@ def _batch_graphs(opts: BuildOptions, model, size, imgsz, rung_made, tmp: Path, 
                 entry["accuracy"] = {**one["accuracy"], "measured_on": key1, "per_image_max_rel_diff": diff}
             if one.get("thresholds"):
                 entry["thresholds"] = dict(one["thresholds"])
+            if one.get("report"):
+                entry["report"] = {**one["report"], "measured_on": key1}
             graphs[key] = entry
             if spec.target == "tensorrt":
                 lint = pipeline.lint_tensorrt(proto, opts.trt_version)  # raises on a violation; the record is the main graph's
@@ -521,7 +541,7 @@ def build(weights, out, opts: BuildOptions | None = None, *, command: str | None
     work = Path(tempfile.mkdtemp(prefix="edge-export-work-"))
     device, amp = checked["device"], checked["amp"]
     stages = StageTable(imgsz, opts.threads, opts.latency_runs, data, opts.val_images, opts.workers, work, progress=True,
-                        device=device)
+                        device=device, report_split=checked["report_split"], report_images=opts.report_images)
     notes: list[str] = []
     try:
         model, prune_info, n_swapped = _model_stages(model, opts, data, work, stages, notes, teacher, device, amp)
@@ -549,7 +569,7 @@ def build(weights, out, opts: BuildOptions | None = None, *, command: str | None
             "tool_version": tool_version(), "source": str(weights), "source_sha256": source_sha,
             "stages": stages.rows, "imgsz": imgsz, "threads": opts.threads, "latency_runs": opts.latency_runs,
             "cpu": cpu_name(), "ort_version": onnxruntime.__version__,
-            "data": str(opts.data) if opts.data else None, "split": "val",
+            "data": str(opts.data) if opts.data else None, "split": "val", "report_split": stages.report_split,
             "losses": losses(stages.rows),
             "settings": _settings(opts, prune_info, n_swapped, calib_info, int8_choice, device=device, amp=amp),
             "graphs": graphs, "notes": notes + [f"onnxruntime vs torch (FP32): {exp['diff']}"],
@@ -575,6 +595,7 @@ def build(weights, out, opts: BuildOptions | None = None, *, command: str | None
             "thresholds_from": thr_from if ev is not None else None,
             "map50": {r["stage"]: r["map50"] for r in stages.rows},
             "map50_95": {r["stage"]: r["map50_95"] for r in stages.rows},
+            "report_split": stages.report_split,
             "build_seconds": round(time.time() - t_start, 1),
         }
         bw.write(tmp, model=bw.model_info(model, params, gmacs), imgsz=imgsz, graphs=graphs, thresholds=thresholds,

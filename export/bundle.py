@@ -41,7 +41,7 @@ def graph_key(target: str, form: str | None, size, main) -> tuple[str, str]:
 def graph_entry(root, key: str, *, input_format: str, channels: str, quantization: dict | None = None,
                 fp32_layers: list[str] | None = None, file: str | None = None, target: str | None = None,
                 size=None, form: str | None = None, isa: list[str] | None = None, accuracy: dict | None = None,
-                thresholds: dict[str, float] | None = None) -> dict[str, Any]:
+                thresholds: dict[str, float] | None = None, report: dict | None = None) -> dict[str, Any]:
     target = target or key
     rel = file or GRAPH_FILES[key]
     e = file_entry(root, rel)
@@ -66,6 +66,8 @@ def graph_entry(root, key: str, *, input_format: str, channels: str, quantizatio
         e["accuracy"] = dict(accuracy)
     if thresholds:
         e["thresholds"] = {k: float(v) for k, v in thresholds.items()}
+    if report is not None:
+        e["report"] = dict(report)
     return e
 
 

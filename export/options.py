@@ -50,6 +50,8 @@ class BuildOptions(BaseModel):
     device: str = "auto"
     amp: Literal["auto", "off", "fp16", "bf16"] = "auto"
     val_images: int | None = None
+    report_split: str = "auto"
+    report_images: int | None = None
     max_drop: float | None = None
     int8: bool = False
     calib: str | None = None
@@ -187,6 +189,14 @@ class BuildOptions(BaseModel):
                 raise OptionError("{%s} {v}: must be >= {low}" % name, name, v=getattr(self, name), low=low)
         if self.val_images is not None and self.val_images < 1:
             raise OptionError("{val_images} {v}: must be >= 1", "val_images", v=self.val_images)
+        if self.report_images is not None and self.report_images < 1:
+            raise OptionError("{report_images} {v}: must be >= 1", "report_images", v=self.report_images)
+        if self.report_split in ("train", "val"):
+            raise OptionError("{report_split} {v}: the {v} split is used by the build itself (fine-tunes train on train, val "
+                              "chooses); report on a split of its own (test), or none", "report_split", v=self.report_split)
+        if self.report_split not in ("auto", "none") and not self.data:
+            raise OptionError("{report_split} {v} evaluates every stage on a split of the dataset: give {data} DATA.yaml",
+                              "report_split", "data", v=self.report_split)
         if self.int8 and not self.calib:
             raise OptionError("{int8} needs calibration images: give {calib} DIR or {calib} DATA.yaml", "int8", "calib")
         if self.calib and not self.int8:

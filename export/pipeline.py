@@ -80,12 +80,14 @@ def swap(model):
 
 def finetune(model, data, *, imgsz, epochs: int, work: Path, tag: str, batch: int = 8, crop=None, workers: int = 2,
              seed: int = 0, val_images: int | None = None, lr0: float | None = None, teacher=None,
-             distill_weight: float = 1.0, progress: bool = True, device: str = "auto", amp: str = "auto"):
+             distill_weight: float = 1.0, progress: bool = True, device: str = "auto", amp: str = "auto",
+             record: dict | None = None):
     """Stage *fine-tune*: a recovery fine-tune (``models.train.train``) of ``model`` on ``data``'s
     train split, from its current weights, in ``work/finetune-<tag>``, on ``device``
     (``auto|cpu|cuda|cuda:N``) with mixed precision ``amp`` (``auto|off|fp16|bf16``); with
     ``teacher`` the teacher's head outputs are soft targets too (``models.distill``). Returns the
-    trained model."""
+    trained model (the best EMA epoch's); ``record``, when given, gets what the run did: ``epochs``
+    (per epoch: its val mAP50 and mAP50-95, the losses), ``best_epoch``, ``distill``."""
     from models.train import train
 
     for p in model.parameters():  # a model that came out of an EMA has requires_grad off
@@ -99,6 +101,10 @@ def finetune(model, data, *, imgsz, epochs: int, work: Path, tag: str, batch: in
                 crop=tuple(crop) if crop else None, workers=workers, seed=seed,
                 final_eval=False, val_images=val_images, progress=progress, device=device, amp=amp,
                 provenance={"stage": f"edge-export recovery fine-tune after {tag}"}, **kw)
+    if record is not None:
+        keys = ("epoch", "val_map50", "val_map50_95", "train_loss", "train_distill")
+        record.update(epochs=[{k: h[k] for k in keys if k in h} for h in res.history], best_epoch=int(res.best_epoch),
+                      distill=teacher is not None, val_images=val_images)
     return res.model
 
 
@@ -320,26 +326,27 @@ def model_graph(spec: GraphSpec, model, imgsz, work, *, frames=None, path=None, 
 
 # ---------------------------------------------------------------------------------------------- checks
 def evaluate_model(model, data, imgsz, *, workers: int = 2, max_images: int | None = None, progress: bool = False,
-                   device: str = "auto"):
-    """Stage *evaluate* of a torch model: COCO mAP on ``data``'s val split at ``imgsz`` on ``device``
+                   device: str = "auto", split: str = "val"):
+    """Stage *evaluate* of a torch model: COCO mAP on ``data``'s ``split`` (val) at ``imgsz`` on ``device``
     (``models.evaluate``, which moves the model back afterwards; no per-class thresholds)."""
     from models.evaluate import evaluate
 
-    return evaluate(model, data, imgsz=tuple(imgsz), batch=4, workers=workers, thresholds=False, progress=progress,
-                    max_images=max_images, device=device)
+    return evaluate(model, data, split=split, imgsz=tuple(imgsz), batch=4, workers=workers, thresholds=False,
+                    progress=progress, max_images=max_images, device=device)
 
 
 def evaluate_graph(path, data, imgsz, *, input_format: str, channels: str, names, threads: int = 2, workers: int = 2,
-                   max_images: int | None = None, progress: bool = False, optimization: str = "all"):
-    """Stage *evaluate* of an ONNX graph: mAP and per-class thresholds on ``data``'s val split, the
-    frames letterboxed as the robot does. ``optimization="disable"`` evaluates Q/DQ as float
-    arithmetic: what the graph computes on a CPU where its form is exact."""
+                   max_images: int | None = None, progress: bool = False, optimization: str = "all", split: str = "val",
+                   thresholds: bool = True):
+    """Stage *evaluate* of an ONNX graph: mAP and (``thresholds``) per-class thresholds on ``data``'s
+    ``split`` (val), the frames letterboxed as the robot does. ``optimization="disable"`` evaluates
+    Q/DQ as float arithmetic: what the graph computes on a CPU where its form is exact."""
     from export.report import onnx_predictor
     from models.evaluate import evaluate
 
     pred = onnx_predictor(path, input_format, channels, threads=threads, optimization=optimization)
-    return evaluate(pred, data, imgsz=tuple(imgsz), batch=4, workers=workers, thresholds=True, input_format="uint8_nhwc_bgr",
-                    progress=progress, max_images=max_images, names=names)
+    return evaluate(pred, data, split=split, imgsz=tuple(imgsz), batch=4, workers=workers, thresholds=thresholds,
+                    input_format="uint8_nhwc_bgr", progress=progress, max_images=max_images, names=names)
 
 
 def lint_tensorrt(proto, trt_version: str) -> dict:

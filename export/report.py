@@ -111,13 +111,22 @@ def _fmt(v, spec: str, empty: str = "-") -> str:
 
 
 def stages_table(stages: list[dict]) -> str:
-    head = "| stage | act | params | GMACs | file | size (MB) | mAP50 | mAP50-95 | CPU latency (ms) |"
-    rows = [head, "|---|---|---:|---:|---|---:|---:|---:|---:|"]
+    """The stage rows as Markdown; with a report split (``row["report"]``), its two columns too."""
+    split = next((s["report"]["split"] for s in stages if s.get("report")), None)
+    head = "| stage | act | params | GMACs | file | size (MB) | mAP50 | mAP50-95 |"
+    rule = "|---|---|---:|---:|---|---:|---:|---:|"
+    if split:
+        head += f" {split} mAP50 | {split} mAP50-95 |"
+        rule += "---:|---:|"
+    rows = [head + " CPU latency (ms) |", rule + "---:|"]
     for s in stages:
+        rep = s.get("report") or {}
         rows.append(
             f"| {s['stage']} | {s.get('act', '-')} | {_fmt(s.get('params'), ',')} | {_fmt(s.get('gmacs'), '.2f')} | "
             f"{s.get('file') or '-'} | {_fmt(s.get('size_mb'), '.2f')} | {_fmt(s.get('map50'), '.4f')} | "
-            f"{_fmt(s.get('map50_95'), '.4f')} | {_fmt(s.get('latency_ms'), '.1f')} |"
+            f"{_fmt(s.get('map50_95'), '.4f')} |"
+            + (f" {_fmt(rep.get('map50'), '.4f')} | {_fmt(rep.get('map50_95'), '.4f')} |" if split else "")
+            + f" {_fmt(s.get('latency_ms'), '.1f')} |"
         )
     return "\n".join(rows)
 
@@ -132,7 +141,9 @@ def render_report(info: dict) -> str:
         f"Latency: onnxruntime {info.get('ort_version', '?')} CPU provider, {info.get('threads', 2)} threads (not spin-waiting), batch 1, "
         f"input {info['imgsz'][0]}x{info['imgsz'][1]}, median of {info.get('latency_runs', 0)} runs on {info.get('cpu', '?')}; "
         "torch stages are timed through a temporary FP32 ONNX export of that stage. "
-        "mAP: " + (f"`{info['data']}` {info.get('split', 'val')} split, models.evaluate (COCO mAP)." if info.get("data") else "no --data given."),
+        "mAP: " + (f"`{info['data']}` {info.get('split', 'val')} split, models.evaluate (COCO mAP)." if info.get("data") else "no --data given.")
+        + (f" The {info['report_split']} columns: the same stages on the {info['report_split']} split, for reporting only "
+           "(thresholds, INT8 precision and the --max-drop gate read val)." if info.get("report_split") else ""),
         "",
     ]
     if info.get("losses"):

@@ -25,9 +25,13 @@ class StageTable:
     ``imgsz``: the main input size; ``threads``/``runs``: onnxruntime threads and timed runs for
     the latency column (0 runs: none); ``data``: the dataset (None: no mAP); ``work``: a scratch
     folder (the torch rows' latency graph); ``device``: where the torch rows are evaluated (the
-    graphs run on the CPU, in onnxruntime)."""
+    graphs run on the CPU, in onnxruntime). ``report_split``: a split every row is evaluated on
+    too, for reporting only (``row["report"]``: its mAP; nothing is chosen or fitted on it: the
+    per-class thresholds, the INT8 precision and the ``--max-drop`` gate read val); None: none;
+    ``report_images``: its first N images (None: all)."""
 
-    def __init__(self, imgsz, threads, runs, data, val_images, workers, work: Path, progress: bool, device: str = "auto"):
+    def __init__(self, imgsz, threads, runs, data, val_images, workers, work: Path, progress: bool, device: str = "auto",
+                 report_split: str | None = None, report_images: int | None = None):
         self.rows: list[dict] = []
         self.imgsz = imgsz
         self.threads = threads
@@ -40,6 +44,31 @@ class StageTable:
         self.device = device
         self.evals: dict[str, object] = {}
         self.act = None  # activation of the exported model (graph rows)
+        self.report_split = report_split if data is not None else None
+        self.report_images = report_images
+
+    def _report(self, ev) -> dict | None:
+        if ev is None:
+            return None
+        return {"split": self.report_split, "images": int(ev.n_images), "map50": float(ev.map50), "map50_95": float(ev.map)}
+
+    def report_torch(self, model) -> dict | None:
+        """The model's mAP on the report split (None without one)."""
+        if self.report_split is None:
+            return None
+        return self._report(pipeline.evaluate_model(model, self.data, self.imgsz, workers=self.workers,
+                                                    max_images=self.report_images, progress=self.progress,
+                                                    device=self.device, split=self.report_split))
+
+    def report_graph(self, path, input_format, channels, names, imgsz=None, optimization: str = "all") -> dict | None:
+        """The graph's mAP on the report split (None without one); no thresholds are fitted there."""
+        if self.report_split is None:
+            return None
+        return self._report(pipeline.evaluate_graph(path, self.data, imgsz or self.imgsz, input_format=input_format,
+                                                    channels=channels, names=names, threads=self.threads,
+                                                    workers=self.workers, max_images=self.report_images,
+                                                    progress=self.progress, optimization=optimization,
+                                                    split=self.report_split, thresholds=False))
 
     def eval_torch(self, model):
         if self.data is None:
@@ -69,11 +98,15 @@ class StageTable:
         finally:
             p.unlink(missing_ok=True)
 
-    def add_torch(self, name: str, model, checked: bool):
+    def add_torch(self, name: str, model, checked: bool, finetune: dict | None = None, report: bool = True):
+        """A torch stage's row; ``finetune``: the record of the fine-tune that made it (its epochs'
+        val mAP, export.pipeline.finetune's ``record``); ``report`` False: not on the report split
+        (a model a fine-tune is about to change: on val only)."""
         from export.prune import count_macs, count_params
 
         t0 = time.time()
         ev = self.eval_torch(model)
+        rep = self.report_torch(model) if report else None
         row = {
             "stage": name, "kind": "torch", "act": str(model.act), "params": count_params(model),
             "gmacs": count_macs(model, self.imgsz) / 1e9, "file": None,
@@ -81,10 +114,14 @@ class StageTable:
             "map50": None if ev is None else float(ev.map50), "map50_95": None if ev is None else float(ev.map),
             "latency_ms": self.torch_latency(model), "checked": bool(checked),
         }
+        if rep is not None:
+            row["report"] = rep
+        if finetune:
+            row["finetune"] = finetune
         self.rows.append(row)
         self.evals[name] = ev
-        log.info("stage %-28s params %s  mAP50 %s  mAP50-95 %s  latency %s ms  (%.0fs)", name, f"{row['params']:,}",
-                 _f4(row["map50"]), _f4(row["map50_95"]), _f1(row["latency_ms"]), time.time() - t0)
+        log.info("stage %-28s params %s  mAP50 %s  mAP50-95 %s%s  latency %s ms  (%.0fs)", name, f"{row['params']:,}",
+                 _f4(row["map50"]), _f4(row["map50_95"]), _rep(rep), _f1(row["latency_ms"]), time.time() - t0)
         return row
 
     def add_graph(self, name: str, path: Path, input_format, channels, names, params, gmacs, *, imgsz=None,
@@ -93,6 +130,7 @@ class StageTable:
 
         t0 = time.time()
         ev = self.eval_graph(path, input_format, channels, names, imgsz, "all" if exact_here else "disable")
+        rep = self.report_graph(path, input_format, channels, names, imgsz, "all" if exact_here else "disable")
         row = {
             "stage": name, "kind": "onnx", "act": self.act, "params": params, "gmacs": gmacs, "file": path.name,
             "size_mb": path.stat().st_size / 1e6,
@@ -100,15 +138,21 @@ class StageTable:
             "latency_ms": latency_ms(path, self.runs, self.threads), "checked": bool(checked),
             "imgsz": list(imgsz or self.imgsz), "evaluated_as": "fused" if exact_here else "qdq-reference",
         }
+        if rep is not None:
+            row["report"] = rep
         self.rows.append(row)
         self.evals[name] = ev
-        log.info("stage %-28s %s  %.2f MB  mAP50 %s  mAP50-95 %s  latency %s ms  (%.0fs)", name, path.name, row["size_mb"],
-                 _f4(row["map50"]), _f4(row["map50_95"]), _f1(row["latency_ms"]), time.time() - t0)
+        log.info("stage %-28s %s  %.2f MB  mAP50 %s  mAP50-95 %s%s  latency %s ms  (%.0fs)", name, path.name, row["size_mb"],
+                 _f4(row["map50"]), _f4(row["map50_95"]), _rep(rep), _f1(row["latency_ms"]), time.time() - t0)
         return row
 
 
 def _f4(v):
     return "-" if v is None else f"{v:.4f}"
+
+
+def _rep(rep):
+    return "" if rep is None else f"  ({rep['split']}: mAP50 {rep['map50']:.4f}, mAP50-95 {rep['map50_95']:.4f})"
 
 
 def _f1(v):
@@ -165,4 +209,7 @@ def accuracy(stages: StageTable, row: dict) -> dict:
         return {}
     acc = {"split": "val", "images": int(ev.n_images), "map50": float(ev.map50), "map50_95": float(ev.map),
            "evaluated_as": row.get("evaluated_as", "fused")}
-    return {"accuracy": acc, "thresholds": dict(ev.thresholds)}
+    out = {"accuracy": acc, "thresholds": dict(ev.thresholds)}
+    if row.get("report"):
+        out["report"] = {**row["report"], "evaluated_as": row.get("evaluated_as", "fused")}
+    return out

@@ -72,3 +72,38 @@ def test_blocks_need_their_markers():
     for bad in ("no markers", "<!-- x:end -->\n<!-- x:begin -->", "<!-- x:begin --><!-- x:end --><!-- x:begin -->"):
         with pytest.raises(UserError):
             replace_named_block(bad, "x", "new")
+
+
+def test_accuracy_block_shows_both_variants_on_test_and_the_recovery_per_epoch():
+    from bench.blocks import accuracy_block
+
+    def stages(orig, ft, relu_ft, int8, distill):
+        ftrec = lambda v: {"epochs": [{"epoch": 1, "val_map50": v - 0.01}, {"epoch": 2, "val_map50": v}],  # noqa: E731
+                           "best_epoch": 2, "distill": distill}
+        return [
+            {"stage": "original", "val": {"map50": 0.61}, "test": {"images": 400, "map50": orig, "map50_95": orig / 2}},
+            {"stage": "pruned", "val": {"map50": 0.53}, "test": None},
+            {"stage": "pruned + fine-tune", "val": {"map50": 0.58}, "test": {"images": 400, "map50": ft, "map50_95": ft / 2},
+             "finetune": ftrec(0.58)},
+            {"stage": "ReLU", "val": {"map50": 0.30}, "test": None},
+            {"stage": "ReLU + fine-tune", "val": {"map50": 0.52}, "test": {"images": 400, "map50": relu_ft, "map50_95": 0.2},
+             "finetune": ftrec(0.52)},
+            {"stage": "FP32 ONNX", "val": {"map50": 0.52}, "test": {"images": 400, "map50": relu_ft, "map50_95": 0.2}},
+            {"stage": "INT8 cpu", "val": {"map50": 0.51}, "test": {"images": 400, "map50": int8, "map50_95": 0.19}},
+        ]
+
+    study = {"_machine_id": "m1", "created_utc": "2026-12-25T01:00:00Z", "command": "python tools/distill_study.py X",
+             "weights": "w.pt", "options": {"epochs": 2, "batch": 16, "crop": [640, 384], "seed": 0, "amp": "off",
+                                            "prune_size": 0.225, "calib_images": 128, "val_images": 200, "imgsz": [1280, 768]},
+             "variants": [{"name": "distilled", "distill": True, "build_seconds": 100.0,
+                           "stages": stages(0.60, 0.57, 0.53, 0.525, True)},
+                          {"name": "labels only", "distill": False, "build_seconds": 90.0,
+                           "stages": stages(0.60, 0.55, 0.50, 0.49, False)}]}
+    text = accuracy_block([study])
+    assert "`bench/results/m1/distill_study.json`" in text and "(400 frames" in text
+    assert "| original (SiLU) | 0.6000 | 0.3000 |  | 0.6000 | 0.3000 |  |" in text
+    assert "| INT8 cpu | 0.5250 | 0.1900 | -7.50 | 0.4900 | 0.1900 | -11.00 |" in text
+    assert "| pruned |" not in text and "| ReLU |" not in text  # before their fine-tunes: val only, in the epoch table
+    assert "| pruned + fine-tune | distilled | 0.5300 | 0.5700 | 0.5800 | epoch 2 |" in text
+    assert "| ReLU + fine-tune | labels only | 0.3000 | 0.5100 | 0.5200 | epoch 2 |" in text
+    assert "No distillation study" in accuracy_block([])

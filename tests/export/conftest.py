@@ -13,11 +13,14 @@ TINY_IMGSZ = (320, 192)  # W, H: multiples of the P5 stride 32
 NAMES = ["box", "disc"]
 
 
-def make_dataset(root: Path, n_train: int = 8, n_val: int = 4, size=(400, 240), seed: int = 0) -> Path:
-    """Coloured rectangles (class 0) and discs (class 1) on noise, upstream YOLO layout."""
+def make_dataset(root: Path, n_train: int = 8, n_val: int = 4, size=(400, 240), seed: int = 0, n_test: int = 0) -> Path:
+    """Coloured rectangles (class 0) and discs (class 1) on noise, upstream YOLO layout; a test
+    split (frames of its own) when ``n_test``."""
     rng = np.random.default_rng(seed)
     w, h = size
-    for split, n in (("train", n_train), ("val", n_val)):
+    for split, n in (("train", n_train), ("val", n_val), ("test", n_test)):
+        if not n:
+            continue
         (root / "images" / split).mkdir(parents=True, exist_ok=True)
         (root / "labels" / split).mkdir(parents=True, exist_ok=True)
         for i in range(n):
@@ -35,7 +38,8 @@ def make_dataset(root: Path, n_train: int = 8, n_val: int = 4, size=(400, 240), 
                 lines.append(f"{c} {(x0 + bw / 2) / w:.6f} {(y0 + bh / 2) / h:.6f} {bw / w:.6f} {bh / h:.6f}")
             cv2.imwrite(str(root / "images" / split / f"{i:03d}.jpg"), img)
             (root / "labels" / split / f"{i:03d}.txt").write_text("\n".join(lines) + "\n")
-    (root / "data.yaml").write_text(f"path: {root}\ntrain: images/train\nval: images/val\nnc: 2\nnames: {NAMES}\n")
+    test = "test: images/test\n" if n_test else ""
+    (root / "data.yaml").write_text(f"path: {root}\ntrain: images/train\nval: images/val\n{test}nc: 2\nnames: {NAMES}\n")
     return root / "data.yaml"
 
 
@@ -50,7 +54,7 @@ def tiny_model(act: str = "silu", seed: int = 0):
 
 @pytest.fixture(scope="session")
 def tiny_data(tmp_path_factory) -> Path:
-    return make_dataset(tmp_path_factory.mktemp("tinydata"))
+    return make_dataset(tmp_path_factory.mktemp("tinydata"), n_test=3)
 
 
 @pytest.fixture(scope="session")

@@ -16,6 +16,7 @@ from edge.bundle import load_bundle, sha256_file
 from export.stagetable import StageTable, check_drop
 from export.cli import main
 from export.onnx_export import ort_session, read_metadata, to_graph_input
+from tests.export.conftest import TINY_IMGSZ
 
 
 
@@ -133,6 +134,10 @@ def test_plain_build_is_the_model_as_it_is(tiny_ckpt, tmp_path):
     (["--graph-batch", "1"], "--graph-batch '1': 1 must be >= 2"),
     (["--graph-batch", "0"], "--graph-batch '0': 0 must be >= 2"),
     (["--graph-batch", "5,x"], "--graph-batch '5,x': 'x' is not a whole number"),
+    (["--report-split", "val"], "--report-split val: the val split is used by the build itself"),
+    (["--report-split", "train"], "--report-split train: the train split is used by the build itself"),
+    (["--report-split", "test"], "--report-split test evaluates every stage on a split of the dataset: give --data"),
+    (["--report-images", "0"], "--report-images 0: must be >= 1"),
 ])
 def test_bad_flag_combinations_fail_before_work(tiny_ckpt, tmp_path, capsys, extra, message):
     out = tmp_path / "b"
@@ -211,7 +216,7 @@ def test_device_and_amp_reach_the_fine_tunes_and_torch_evaluations(tiny_ckpt, ti
 
     def fake_train(model, data, **kw):
         trained.append(kw)
-        return type("Res", (), {"model": model})()
+        return type("Res", (), {"model": model, "history": [{"epoch": 1, "val_map50": 0.5}], "best_epoch": 1})()
 
     def fake_evaluate(model_or_callable, data, **kw):
         evaluated.append((hasattr(model_or_callable, "parameters"), kw.get("device")))
@@ -228,7 +233,9 @@ def test_device_and_amp_reach_the_fine_tunes_and_torch_evaluations(tiny_ckpt, ti
                  "--epochs", "1", "--latency-runs", "0", "--device", "cuda:1", "--amp", "fp16"]) == 0
     assert asked == ["cuda:1", ("fp16", "cuda:1")]
     assert [(k["device"], k["amp"]) for k in trained] == [("cuda:1", "fp16")]  # --relu: one recovery fine-tune
-    assert evaluated == [(True, "cuda:1")] * 3 + [(False, None)]  # original, ReLU, ReLU + fine-tune; FP32 ONNX
+    # original, ReLU, ReLU + fine-tune on val; the original and ReLU + fine-tune on the report split
+    # too (test: the ReLU model before its fine-tune is not reported); FP32 ONNX on both
+    assert evaluated == [(True, "cuda:1")] * 5 + [(False, None)] * 2
     prov = load_bundle(out).info.provenance
     assert prov["finetune"]["device"] == "cuda:1" and prov["finetune"]["amp"] == "fp16"
     assert prov["options"]["device"] == "cuda:1" and prov["options"]["amp"] == "fp16"
@@ -298,3 +305,53 @@ def test_graph_batch_graphs_compute_what_their_batch_1_graphs_compute(tiny_bundl
         finally:
             one.close()
             two.close()
+
+
+def test_every_stage_and_graph_is_reported_on_the_test_split_and_nothing_is_fitted_there(tiny_bundle, tiny_data):
+    """The tiny data has a test split of its own frames: the build (--report-split auto) evaluates
+    every stage and every graph on it too, records it beside the val figures, and still fits the
+    thresholds on val: the bundle's thresholds are those of the cpu graph evaluated on val, and the
+    test figure of a graph is what evaluating that graph file on test gives."""
+    from export import pipeline
+    from models.data import load_data_config
+
+    b = load_bundle(tiny_bundle)
+    n_test = len(load_data_config(tiny_data).images("test"))
+    rows = b.info.stages
+    reported = [r for r in rows if r["stage"] not in ("pruned", "ReLU")]  # those two: before their fine-tunes, val only
+    assert all("report" not in r for r in rows if r not in reported)
+    assert reported and all(r["report"]["split"] == "test" and r["report"]["images"] == n_test for r in reported)
+    for key, g in b.info.graphs.items():
+        assert g.report is not None and g.report.split == "test" and g.report.images == n_test, key
+        assert g.accuracy.split == "val" and g.accuracy.images != n_test
+        if g.batch > 1:
+            assert g.report.measured_on == g.accuracy.measured_on
+    fp32 = b.info.graphs["reference"]
+    direct = pipeline.evaluate_graph(tiny_bundle / fp32.file, tiny_data, TINY_IMGSZ, input_format=fp32.input_format,
+                                     channels=fp32.channels, names=b.info.model.names, split="test", thresholds=False)
+    assert fp32.report.map50 == pytest.approx(direct.map50, abs=1e-9)
+    assert fp32.report.map50_95 == pytest.approx(direct.map, abs=1e-9)
+    cpu = b.info.graphs["cpu"]
+    on_val = pipeline.evaluate_graph(tiny_bundle / cpu.file, tiny_data, TINY_IMGSZ, input_format=cpu.input_format,
+                                     channels=cpu.channels, names=b.info.model.names)
+    assert b.info.thresholds == pytest.approx(dict(on_val.thresholds))
+    report = (tiny_bundle / "report.md").read_text()
+    assert "| test mAP50 | test mAP50-95 |" in report and "for reporting only" in report
+    # the recovery fine-tunes' epochs are in their rows: how much each epoch recovered, on val
+    ft = next(r for r in rows if r["stage"] == "ReLU + fine-tune")["finetune"]
+    assert ft["distill"] is True and ft["best_epoch"] == 1 and [e["epoch"] for e in ft["epochs"]] == [1]
+    assert 0.0 <= ft["epochs"][0]["val_map50"] <= 1.0 and "train_distill" in ft["epochs"][0]
+
+
+def test_report_split_none_and_a_split_the_data_lacks(tiny_ckpt, tiny_data, tmp_path, capsys):
+    out = tmp_path / "b"
+    assert main(["build", str(tiny_ckpt), "--out", str(out), "--imgsz", *map(str, TINY_IMGSZ), "--data", str(tiny_data),
+                 "--latency-runs", "0", "--report-split", "none"]) == 0
+    b = load_bundle(out)
+    assert all("report" not in r for r in b.info.stages) and all(g.report is None for g in b.info.graphs.values())
+    assert "test mAP50" not in (out / "report.md").read_text()
+    capsys.readouterr()
+    assert main(["build", str(tiny_ckpt), "--out", str(tmp_path / "c"), "--data", str(tiny_data), "--report-split", "holdout"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--report-split holdout" in err[0] and "it has train, val, test" in err[0], err
+    assert not (tmp_path / "c").exists()
