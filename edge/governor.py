@@ -66,6 +66,12 @@ class RungGovernor:
     _runs: int = 0
     _at: int = 0
     exhausted: bool = False
+    # every block's p95 while the run is young (how the run time settles after the start-up
+    # measurement: summary.json's step_down.blocks), then only counted
+    keep_blocks: int = 120
+    blocks: list[tuple] = field(default_factory=list)
+    n_blocks: int = 0
+    worst_block_ms: float = 0.0
 
     def __post_init__(self):
         if not self.rungs:
@@ -89,6 +95,10 @@ class RungGovernor:
             return None
         p95 = float(np.percentile(self._block, 95))
         self._block = []
+        self.n_blocks += 1
+        self.worst_block_ms = max(self.worst_block_ms, 1e3 * p95)
+        if len(self.blocks) < self.keep_blocks:
+            self.blocks.append((self._runs, None if t_s is None else round(t_s, 3), round(1e3 * p95, 3), self.current))
         if p95 <= self.allowed_s:
             self._strikes = 0
             return None
@@ -107,4 +117,6 @@ class RungGovernor:
     def to_dict(self) -> dict:
         return {"rungs": list(self.rungs), "running": self.current, "allowed_ms": round(1e3 * self.allowed_s, 3),
                 "window": self.window, "strikes": self.strikes, "steps": [s.to_dict() for s in self.steps],
-                "exhausted": self.exhausted, "runs": self._runs}
+                "exhausted": self.exhausted, "runs": self._runs,
+                "blocks": [{"run": r, "t_s": t, "p95_ms": p, "rung": g} for r, t, p, g in self.blocks],
+                "blocks_total": self.n_blocks, "worst_block_p95_ms": round(self.worst_block_ms, 3)}

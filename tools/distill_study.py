@@ -83,6 +83,9 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     a = ap.parse_args(argv)
 
+    import logging
+
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     from bench.machine import machine_info
     from earlap.atomic import atomic_write_text, json_safe
     from earlap.errors import UserError

@@ -75,3 +75,15 @@ def test_bad_settings_are_refused(kw):
     args = dict(rungs=["a"], allowed_s=ALLOWED) | kw
     with pytest.raises(ValueError):
         RungGovernor(**args)
+
+
+def test_the_young_run_s_blocks_are_kept_for_the_summary_then_only_counted():
+    gov = RungGovernor(["1280x768", "960x576"], ALLOWED, window=25, strikes=2, keep_blocks=3)
+    # block 1: 20 ms; blocks 2 and 3: 45 ms -> the step after block 3; block 4 on the lower rung
+    feed(gov, [0.020] * 25 + [0.045] * 50 + [0.010] * 25 + [0.012] * 25)
+    d = gov.to_dict()
+    assert [(b["run"], b["p95_ms"], b["rung"]) for b in d["blocks"]] == [(25, 20.0, "1280x768"), (50, 45.0, "1280x768"),
+                                                                          (75, 45.0, "1280x768")]
+    assert d["blocks"][1]["t_s"] == pytest.approx(0.04 * 49)
+    assert d["blocks_total"] == 5 and d["worst_block_p95_ms"] == pytest.approx(45.0)
+    assert gov.current == "960x576"
