@@ -214,6 +214,48 @@ def accuracy_block(studies: list[dict]) -> str:
     return "\n".join(L)
 
 
+DEMO_MODEL_EVAL = ROOT / "models" / "weights" / "demo-yolov5n.test.json"
+DEMO_MODEL_CURVE = ROOT / "docs" / "figures" / "demo-model-curve.json"
+
+
+def demo_model_block(eval_json: str | Path = DEMO_MODEL_EVAL, curve_json: str | Path = DEMO_MODEL_CURVE,
+                     relative_to: str | Path = ROOT) -> str:
+    """The demo model's accuracy on the test split, from its committed ``edge-models eval --json``
+    (per class AP50 and AP50-95; no thresholds: those are fitted on val), and its training curve
+    when one is committed (``tools/training_curve.py``)."""
+    import os
+
+    p = Path(eval_json)
+    if not p.is_file():
+        return f"No test-split evaluation of the demo model committed yet (`{p.name}`).\n"
+    d = json.loads(p.read_text())
+    rel = lambda q: Path(os.path.relpath(Path(q).resolve(), Path(relative_to).resolve())).as_posix()  # noqa: E731
+    st, prov = d.get("settings", {}), d.get("provenance", {})
+    w = (prov.get("weights") or {}).get("path", "the demo model")
+    size = st.get("imgsz")
+    n_lab = sum(c["n_labels"] for c in d["per_class"].values())
+    L = [f"Generated from [{rel(p)}]({rel(p)}) (`edge-models eval --weights {w} --data DATA.yaml --split test --json "
+         f"{rel(p)}`, then `edge-bench readme`): the {d['n_images']} frames of the test split ({n_lab} labelled "
+         f"artifacts), rendered in worlds of their own; nothing was chosen on them"
+         + (f"; {size[0]}x{size[1]}" if size else "") + ".", "",
+         "| class | labels | AP50 | AP50-95 |", "|---|---:|---:|---:|",
+         f"| **all** | {n_lab} | **{d['map50']:.4f}** | **{d['map50_95']:.4f}** |"]
+    for name, c in d["per_class"].items():
+        L.append(f"| {name} | {c['n_labels']} | {_f(c['ap50'])} | {_f(c['ap50_95'])} |")
+    cp = Path(curve_json)
+    if cp.is_file():
+        c = json.loads(cp.read_text())
+        f = c["flat"]
+        png = cp.with_suffix(".png")
+        L += ["", f"Training curve: [{rel(cp)}]({rel(cp)}) (`{c['command']}`): {len(c['rows'])} epochs in "
+                  f"{len(c['runs'])} run(s); " + (f"the last {f['window']} epochs gained {f['gain_points']:+.2f} mAP50 points "
+                  f"on val ({'flat' if f['flat'] else 'not flat'}: the bar is {f['points']:g})" if "gain_points" in f
+                  else f["reason"]) + "."]
+        if png.is_file():
+            L += ["", f"![training curve]({rel(png)})"]
+    return "\n".join(L) + "\n"
+
+
 def update_blocks(readme: str | Path, blocks: dict[str, str]) -> bool:
     """Rewrite the named blocks of ``readme`` that it has markers for, atomically; True if it changed."""
     from earlap.atomic import atomic_write_text
@@ -234,7 +276,8 @@ def readme_blocks(readme: str | Path = ROOT / "README.md") -> dict[str, str]:
     """Every generated block of the project README, from the committed files."""
     rel = Path(readme).resolve().parent
     return {"ladder": ladder_block(DEMO_BUNDLE, rel), "demo": demo_block(load_demo_results()),
-            "accuracy": accuracy_block(load_distill_studies())}
+            "accuracy": accuracy_block(load_distill_studies()),
+            "demomodel": demo_model_block(DEMO_MODEL_EVAL, DEMO_MODEL_CURVE, rel)}
 
 
 def calibrators_block(results_dir: str | Path = RESULTS) -> str:

@@ -1,6 +1,7 @@
 """The README's generated blocks are what the committed files give (nobody typed them), and the
 block machinery refuses a README without its markers."""
 
+import json
 from pathlib import Path
 
 import pytest
@@ -107,3 +108,25 @@ def test_accuracy_block_shows_both_variants_on_test_and_the_recovery_per_epoch()
     assert "| pruned + fine-tune | distilled | 0.5300 | 0.5700 | 0.5800 | epoch 2 |" in text
     assert "| ReLU + fine-tune | labels only | 0.3000 | 0.5100 | 0.5200 | epoch 2 |" in text
     assert "No distillation study" in accuracy_block([])
+
+
+def test_demo_model_block_is_the_eval_json_per_class_and_its_curve(tmp_path):
+    from bench.blocks import demo_model_block
+
+    ev = {"map50": 0.61234, "map50_95": 0.35, "n_images": 400, "settings": {"imgsz": [1280, 768]},
+          "provenance": {"weights": {"path": "models/weights/m.pt"}},
+          "per_class": {"cube": {"n_labels": 80, "ap50": 0.95, "ap50_95": 0.6},
+                        "helmet": {"n_labels": 90, "ap50": 0.37, "ap50_95": None}}}
+    (tmp_path / "m.test.json").write_text(json.dumps(ev))
+    text = demo_model_block(tmp_path / "m.test.json", tmp_path / "none.json", tmp_path)
+    assert "[m.test.json](m.test.json)" in text and "400 frames of the test split (170 labelled" in text
+    assert "| **all** | 170 | **0.6123** | **0.3500** |" in text and "| helmet | 90 | 0.3700 | - |" in text
+    assert "Training curve" not in text
+    curve = {"command": "python tools/training_curve.py --run r", "runs": [{}], "rows": [{}] * 24,
+             "flat": {"window": 10, "points": 0.5, "gain_points": 0.41, "flat": True}}
+    (tmp_path / "c.json").write_text(json.dumps(curve))
+    (tmp_path / "c.png").write_bytes(b"\x89PNG")
+    text = demo_model_block(tmp_path / "m.test.json", tmp_path / "c.json", tmp_path)
+    assert "24 epochs in 1 run(s); the last 10 epochs gained +0.41 mAP50 points on val (flat" in text
+    assert "![training curve](c.png)" in text
+    assert "No test-split evaluation" in demo_model_block(tmp_path / "nope.json", tmp_path / "c.json", tmp_path)
