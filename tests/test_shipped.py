@@ -52,6 +52,21 @@ def test_demo_model_loads_strictly_with_the_catalogue_names():
     assert y.shape[-1] == 12 and torch.isfinite(y).all()
 
 
+def test_demo_model_test_split_figures_are_of_the_committed_model():
+    """The README's demo-model table is generated from this file: it must be the evaluation of the
+    committed checkpoint, on the test split, at the size the model runs."""
+    from edge.bundle import sha256_file
+
+    d = json.loads((ROOT / "models" / "weights" / "demo-yolov5n.test.json").read_text())
+    assert d["provenance"]["weights"]["sha256"] == sha256_file(WEIGHTS), "re-run edge-models eval --split test on the new model"
+    assert d["settings"]["split"] == "test" and d["settings"]["imgsz"] == [1280, 768] and d["n_images"] >= 400
+    per = d["per_class"]
+    from edge.artifacts import NAMES
+
+    assert tuple(per) == NAMES
+    assert sum(c["n_labels"] for c in per.values()) > 0 and 0.0 < d["map50"] <= 1.0
+
+
 def test_demo_bundle_verifies_and_comes_from_the_demo_model():
     from edge.artifacts import NAMES
     from edge.bundle import load_bundle, sha256_file
