@@ -70,7 +70,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     t.add_argument("--epochs", type=int, default=0, metavar="E", help="recovery fine-tune epochs after pruning and after the swap (default 0: none)")
     t.add_argument("--batch", type=int, default=8, metavar="B", help="fine-tune batch size (default 8)")
     t.add_argument("--crop", type=int, nargs=2, metavar=("W", "H"), help="fine-tune on native-scale crops of this size (faster on CPUs)")
-    t.add_argument("--lr0", type=float, metavar="LR", help="fine-tune initial learning rate (default: models' default)")
+    t.add_argument("--lr0", type=float, metavar="LR",
+                   help="fine-tune learning rate (SGD, cosine over the fine-tune; default 0.002: export.pipeline.recovery_recipe)")
     t.add_argument("--distill", action=argparse.BooleanOptionalAction, default=True,
                    help="the fine-tunes also learn the unpruned original's head outputs (models.distill; default on)")
     t.add_argument("--distill-weight", type=float, default=1.0, metavar="W",
@@ -583,8 +584,8 @@ def build(weights, out, opts: BuildOptions | None = None, *, command: str | None
             "data": str(Path(opts.data).resolve()) if opts.data else None,
             "pruning": prune_info,
             "relu": {"swapped_modules": n_swapped} if opts.relu else None,
-            "finetune": {"epochs": opts.epochs, "batch": opts.batch, "crop": opts.crop, "lr0": opts.lr0, "seed": opts.seed,
-                         "device": device, "amp": amp,
+            "finetune": {"epochs": opts.epochs, "batch": opts.batch, "crop": opts.crop, "seed": opts.seed,
+                         "device": device, "amp": amp, **_recipe_record(opts),
                          "distill": {"teacher": "the unpruned original (SiLU)", "weight": opts.distill_weight} if teacher is not None else None}
             if opts.epochs else None,
             "calibration": calib_info,
@@ -615,6 +616,14 @@ def build(weights, out, opts: BuildOptions | None = None, *, command: str | None
     return out
 
 
+def _recipe_record(opts) -> dict:
+    """The recovery fine-tunes' schedule (export.pipeline.recovery_recipe), for the provenance."""
+    r = pipeline.recovery_recipe(opts.epochs, opts.batch, opts.lr0)
+    h = r["hyp"]
+    return {"lr0": r["lr0"], "optimizer": "sgd", "schedule": r["schedule"], "lrf": h.lrf, "warmup_epochs": h.warmup_epochs,
+            "warmup_bias_lr": h.warmup_bias_lr, "nbs": h.nbs}
+
+
 def _settings(opts, prune_info, n_swapped, calib_info, int8_choice, *, device: str, amp: str) -> dict:
     targets = opts.targets
     s = {"imgsz": f"{opts.imgsz[0]}x{opts.imgsz[1]}", "input": "uint8 NHWC (in-graph preprocessing)" if opts.image_input else "float32 NCHW",
@@ -628,7 +637,9 @@ def _settings(opts, prune_info, n_swapped, calib_info, int8_choice, *, device: s
     if opts.relu:
         s["activation"] = f"SiLU -> ReLU ({n_swapped} modules)"
     if opts.epochs:
+        r = _recipe_record(opts)
         s["fine-tune"] = (f"{opts.epochs} epochs per recovery stage, batch {opts.batch}" + (f", crops {opts.crop[0]}x{opts.crop[1]}" if opts.crop else "")
+                          + f", SGD lr0 {r['lr0']:g} {r['schedule']} to {r['lrf']:g} x, warm-up {r['warmup_epochs']:g} epoch(s)"
                           + (f", distilled from the original (weight {opts.distill_weight:g})" if opts.distill else ", no distillation")
                           + f", on {device} (amp {amp})")
     if calib_info:

@@ -78,6 +78,24 @@ def swap(model):
     return swap_to_relu(model)
 
 
+RECOVERY_LR0 = 0.002  # SGD; the demo model's continued training at this rate rose steadily (docs/export.md)
+
+
+def recovery_recipe(epochs: int, batch: int, lr0: float | None = None) -> dict:
+    """The recovery fine-tune's schedule, for a model that is already trained: SGD at ``lr0``
+    (default :data:`RECOVERY_LR0`), a cosine decay to 1 % of it over the fine-tune, a linear warm-up
+    of a quarter of the epochs (at most one) from zero for every parameter group (no high bias rate:
+    that is for a network starting from scratch), and no gradient accumulation (nominal batch =
+    ``batch``: a short fine-tune keeps all its optimizer steps). Until 2026-12-25 the fine-tunes
+    ran models' training defaults, whose 3-epoch warm-up outlasted a 2-epoch fine-tune: the rate
+    was still rising when it ended and the first epoch was the better one (docs/export.md).
+    Returns ``{"lr0", "schedule", "hyp"}`` (``hyp``: :class:`models.recipe.Hyp`)."""
+    from models.recipe import Hyp
+
+    hyp = Hyp(warmup_epochs=min(1.0, epochs / 4.0), warmup_bias_lr=0.0, nbs=int(batch))
+    return {"lr0": float(RECOVERY_LR0 if lr0 is None else lr0), "schedule": "cosine", "hyp": hyp}
+
+
 def finetune(model, data, *, imgsz, epochs: int, work: Path, tag: str, batch: int = 8, crop=None, workers: int = 2,
              seed: int = 0, val_images: int | None = None, lr0: float | None = None, teacher=None,
              distill_weight: float = 1.0, progress: bool = True, device: str = "auto", amp: str = "auto",
@@ -87,14 +105,14 @@ def finetune(model, data, *, imgsz, epochs: int, work: Path, tag: str, batch: in
     (``auto|cpu|cuda|cuda:N``) with mixed precision ``amp`` (``auto|off|fp16|bf16``); with
     ``teacher`` the teacher's head outputs are soft targets too (``models.distill``). Returns the
     trained model (the best EMA epoch's); ``record``, when given, gets what the run did: ``epochs``
-    (per epoch: its val mAP50 and mAP50-95, the losses), ``best_epoch``, ``distill``."""
+    (per epoch: its val mAP50 and mAP50-95, the losses), ``best_epoch``, ``distill``, ``recipe``.
+    The schedule is :func:`recovery_recipe`'s (``lr0`` overrides its rate)."""
     from models.train import train
 
     for p in model.parameters():  # a model that came out of an EMA has requires_grad off
         p.requires_grad_(True)
-    kw = {}
-    if lr0 is not None:
-        kw["lr0"] = lr0
+    recipe = recovery_recipe(epochs, batch, lr0)
+    kw = dict(recipe)
     if teacher is not None:
         kw.update(teacher=teacher, distill_weight=distill_weight)
     res = train(model, data, imgsz=tuple(imgsz), epochs=epochs, out=Path(work) / f"finetune-{tag}", batch=batch,
@@ -103,8 +121,11 @@ def finetune(model, data, *, imgsz, epochs: int, work: Path, tag: str, batch: in
                 provenance={"stage": f"edge-export recovery fine-tune after {tag}"}, **kw)
     if record is not None:
         keys = ("epoch", "val_map50", "val_map50_95", "train_loss", "train_distill")
+        hyp = recipe["hyp"]
         record.update(epochs=[{k: h[k] for k in keys if k in h} for h in res.history], best_epoch=int(res.best_epoch),
-                      distill=teacher is not None, val_images=val_images)
+                      distill=teacher is not None, val_images=val_images,
+                      recipe={"optimizer": "sgd", "lr0": recipe["lr0"], "schedule": recipe["schedule"], "lrf": hyp.lrf,
+                              "warmup_epochs": hyp.warmup_epochs, "warmup_bias_lr": hyp.warmup_bias_lr, "nbs": hyp.nbs})
     return res.model
 
 

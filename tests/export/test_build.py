@@ -233,6 +233,10 @@ def test_device_and_amp_reach_the_fine_tunes_and_torch_evaluations(tiny_ckpt, ti
                  "--epochs", "1", "--latency-runs", "0", "--device", "cuda:1", "--amp", "fp16"]) == 0
     assert asked == ["cuda:1", ("fp16", "cuda:1")]
     assert [(k["device"], k["amp"]) for k in trained] == [("cuda:1", "fp16")]  # --relu: one recovery fine-tune
+    # the recovery recipe: a warm-up of a quarter of the (one) epoch from zero, no accumulation, cosine
+    k = trained[0]
+    assert k["lr0"] == 0.002 and k["schedule"] == "cosine"
+    assert (k["hyp"].warmup_epochs, k["hyp"].warmup_bias_lr, k["hyp"].nbs) == (0.25, 0.0, 8)
     # original, ReLU, ReLU + fine-tune on val; the original and ReLU + fine-tune on the report split
     # too (test: the ReLU model before its fine-tune is not reported); FP32 ONNX on both
     assert evaluated == [(True, "cuda:1")] * 5 + [(False, None)] * 2
