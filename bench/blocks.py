@@ -65,16 +65,25 @@ def ladder_block(bundle_dir: str | Path = DEMO_BUNDLE, relative_to: str | Path =
          "that of the graph's Q/DQ arithmetic, what a CPU it is right for computes. Latencies: the benchmark block below "
          "(the build's own timings, in report.md, ran beside other work). A batch-N graph carries the accuracy of its "
          "batch-1 graph (\"of `KEY`\"), whose outputs it was checked to equal image by image at the build.", ""]
-    L.append("| rung | graph | batch | form | right for | val mAP50 | mAP50-95 |")
-    L.append("|---|---|---:|---|---|---:|---:|")
+    reps = [g.report for g in info.graphs.values() if g.report is not None]
+    rsplit = reps[0].split if reps else None
+    if rsplit:
+        L[0] += (f" The {rsplit} columns: the same graph on the {rsplit} split ({'/'.join(map(str, sorted({r.images for r in reps})))} "
+                 "frames), for reporting only (nothing is chosen on it).")
+    L.append("| rung | graph | batch | form | right for | val mAP50 | mAP50-95 |" + (f" {rsplit} mAP50 | {rsplit} mAP50-95 |" if rsplit else ""))
+    L.append("|---|---|---:|---|---|---:|---:|" + ("---:|---:|" if rsplit else ""))
     for size in b.rungs():
         for key, g in b.graphs_at(size).items():
             acc = g.accuracy
             m = _f(acc.map50 if acc else None) + (" (Q/DQ reference)" if acc and acc.evaluated_as == "qdq-reference" else "")
             if acc and acc.measured_on and acc.measured_on != key:
                 m += f" (of `{acc.measured_on}`)"
-            L.append(f"| {size[0]}x{size[1]} | `{key}` | {g.batch} | {g.form or g.precision} | {', '.join(g.isa) or 'any CPU'} "
-                     f"| {m} | {_f(acc.map50_95 if acc else None)} |")
+            row = (f"| {size[0]}x{size[1]} | `{key}` | {g.batch} | {g.form or g.precision} | {', '.join(g.isa) or 'any CPU'} "
+                   f"| {m} | {_f(acc.map50_95 if acc else None)} |")
+            if rsplit:
+                r = g.report
+                row += f" {_f(r.map50 if r else None)} | {_f(r.map50_95 if r else None)} |"
+            L.append(row)
     return "\n".join(L) + "\n"
 
 

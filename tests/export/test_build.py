@@ -359,3 +359,13 @@ def test_report_split_none_and_a_split_the_data_lacks(tiny_ckpt, tiny_data, tmp_
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--report-split holdout" in err[0] and "it has train, val, test" in err[0], err
     assert not (tmp_path / "c").exists()
+
+
+def test_the_ladder_block_shows_the_report_split_beside_val(tiny_bundle):
+    from bench.blocks import ladder_block
+
+    text = ladder_block(tiny_bundle, tiny_bundle)
+    b = load_bundle(tiny_bundle)
+    assert "| val mAP50 | mAP50-95 | test mAP50 | test mAP50-95 |" in text and "for reporting only" in text
+    g = b.info.graphs["cpu"]
+    assert f"| {g.accuracy.map50:.4f} | {g.accuracy.map50_95:.4f} | {g.report.map50:.4f} | {g.report.map50_95:.4f} |" in text
