@@ -622,7 +622,12 @@ def test_daemon_runs_on_ros2_topics_and_publishes_its_results(world, tmp_path):
     pub = s["ros2_outputs"]
     assert pub["failed_total"] == 0 and pub["published"]["reports"] == len(headers), pub
     assert pub["published"]["markers"] == sum(1 for a in arrays if any(m.ns == "earlap/objects" for m in a.markers))
-    assert pub["published"]["detections"] == len(rec["detections"]) and pub["acked_at_close"]["reports"] is True
+    # every inferred frame's detections were published; the listener, in this process and behind
+    # keep-last histories (the writer's and its own), receives all of them only when its thread keeps
+    # up, which depends on how busy the machine is (a niced training run beside the suite lost 99 of
+    # 415): so received <= published, and each one received is an inferred frame's
+    assert pub["published"]["detections"] == st["frames_inferred"] and pub["acked_at_close"]["reports"] is True
+    assert 0 < len(rec["detections"]) <= pub["published"]["detections"]
     assert pub["published"]["diagnostics"] >= len(rec["diagnostics"]) >= 5  # the first may precede the match
     # diagnostics at 1 Hz: the daemon and every camera; rear_left not active while silent
     diags = rec["diagnostics"]
@@ -634,7 +639,7 @@ def test_daemon_runs_on_ros2_topics_and_publishes_its_results(world, tmp_path):
     during = [st_.message for t, d in diags if marks["silent"] + 1.0 < t < marks["resumed"]
               for st_ in d.status if st_.name == "earlap: camera rear_left"]
     assert "stalled" in during, during
-    # detections: every inferred frame, 2 boxes each
+    # detections: inferred frames (all of them when the listener kept up), 2 boxes each
     dets = [json.loads(m.data) for _, m in rec["detections"]]
-    assert len(dets) == st["frames_inferred"]
+    assert 0 < len(dets) <= st["frames_inferred"] and all(d["camera"] in ENC for d in dets)
     assert all(len(d["detections"]) == 2 and len(d["detections"][0]["box"]) == 4 for d in dets)
