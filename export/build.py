@@ -618,10 +618,7 @@ def build(weights, out, opts: BuildOptions | None = None, *, command: str | None
 
 def _recipe_record(opts) -> dict:
     """The recovery fine-tunes' schedule (export.pipeline.recovery_recipe), for the provenance."""
-    r = pipeline.recovery_recipe(opts.epochs, opts.batch, opts.lr0)
-    h = r["hyp"]
-    return {"lr0": r["lr0"], "optimizer": "sgd", "schedule": r["schedule"], "lrf": h.lrf, "warmup_epochs": h.warmup_epochs,
-            "warmup_bias_lr": h.warmup_bias_lr, "nbs": h.nbs}
+    return pipeline.recipe_record(pipeline.recovery_recipe(opts.epochs, opts.batch, opts.lr0))
 
 
 def _settings(opts, prune_info, n_swapped, calib_info, int8_choice, *, device: str, amp: str) -> dict:

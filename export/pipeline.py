@@ -96,6 +96,13 @@ def recovery_recipe(epochs: int, batch: int, lr0: float | None = None) -> dict:
     return {"lr0": float(RECOVERY_LR0 if lr0 is None else lr0), "schedule": "cosine", "hyp": hyp}
 
 
+def recipe_record(recipe: dict) -> dict:
+    """A :func:`recovery_recipe` as plain values (provenance, stage rows)."""
+    h = recipe["hyp"]
+    return {"optimizer": "sgd", "lr0": recipe["lr0"], "schedule": recipe["schedule"], "lrf": h.lrf,
+            "warmup_epochs": h.warmup_epochs, "warmup_bias_lr": h.warmup_bias_lr, "nbs": h.nbs}
+
+
 def finetune(model, data, *, imgsz, epochs: int, work: Path, tag: str, batch: int = 8, crop=None, workers: int = 2,
              seed: int = 0, val_images: int | None = None, lr0: float | None = None, teacher=None,
              distill_weight: float = 1.0, progress: bool = True, device: str = "auto", amp: str = "auto",
@@ -121,11 +128,8 @@ def finetune(model, data, *, imgsz, epochs: int, work: Path, tag: str, batch: in
                 provenance={"stage": f"edge-export recovery fine-tune after {tag}"}, **kw)
     if record is not None:
         keys = ("epoch", "val_map50", "val_map50_95", "train_loss", "train_distill")
-        hyp = recipe["hyp"]
         record.update(epochs=[{k: h[k] for k in keys if k in h} for h in res.history], best_epoch=int(res.best_epoch),
-                      distill=teacher is not None, val_images=val_images,
-                      recipe={"optimizer": "sgd", "lr0": recipe["lr0"], "schedule": recipe["schedule"], "lrf": hyp.lrf,
-                              "warmup_epochs": hyp.warmup_epochs, "warmup_bias_lr": hyp.warmup_bias_lr, "nbs": hyp.nbs})
+                      distill=teacher is not None, val_images=val_images, recipe=recipe_record(recipe))
     return res.model
 
 

@@ -52,38 +52,28 @@ class StageTable:
             return None
         return {"split": self.report_split, "images": int(ev.n_images), "map50": float(ev.map50), "map50_95": float(ev.map)}
 
-    def report_torch(self, model) -> dict | None:
-        """The model's mAP on the report split (None without one)."""
-        if self.report_split is None:
+    def eval_torch(self, model, report: bool = False):
+        """mAP of a torch model on val, or (``report``) on the report split (None without data or
+        without a report split)."""
+        split = self.report_split if report else "val"
+        if self.data is None or split is None:
             return None
-        return self._report(pipeline.evaluate_model(model, self.data, self.imgsz, workers=self.workers,
-                                                    max_images=self.report_images, progress=self.progress,
-                                                    device=self.device, split=self.report_split))
+        return pipeline.evaluate_model(model, self.data, self.imgsz, workers=self.workers,
+                                       max_images=self.report_images if report else self.val_images,
+                                       progress=self.progress, device=self.device, split=split)
 
-    def report_graph(self, path, input_format, channels, names, imgsz=None, optimization: str = "all") -> dict | None:
-        """The graph's mAP on the report split (None without one); no thresholds are fitted there."""
-        if self.report_split is None:
-            return None
-        return self._report(pipeline.evaluate_graph(path, self.data, imgsz or self.imgsz, input_format=input_format,
-                                                    channels=channels, names=names, threads=self.threads,
-                                                    workers=self.workers, max_images=self.report_images,
-                                                    progress=self.progress, optimization=optimization,
-                                                    split=self.report_split, thresholds=False))
-
-    def eval_torch(self, model):
-        if self.data is None:
-            return None
-        return pipeline.evaluate_model(model, self.data, self.imgsz, workers=self.workers, max_images=self.val_images,
-                                       progress=self.progress, device=self.device)
-
-    def eval_graph(self, path, input_format, channels, names, imgsz=None, optimization: str = "all"):
-        """mAP of a graph on val at ``imgsz`` (default the main size). ``optimization="disable"``
+    def eval_graph(self, path, input_format, channels, names, imgsz=None, optimization: str = "all", report: bool = False):
+        """mAP (and the per-class thresholds) of a graph on val at ``imgsz`` (default the main size), or
+        (``report``) on the report split, where no thresholds are fitted. ``optimization="disable"``
         evaluates Q/DQ as float arithmetic: what the graph computes on a CPU where its form is exact."""
-        if self.data is None:
+        split = self.report_split if report else "val"
+        if self.data is None or split is None:
             return None
         return pipeline.evaluate_graph(path, self.data, imgsz or self.imgsz, input_format=input_format, channels=channels,
-                                       names=names, threads=self.threads, workers=self.workers, max_images=self.val_images,
-                                       progress=self.progress, optimization=optimization)
+                                       names=names, threads=self.threads, workers=self.workers,
+                                       max_images=self.report_images if report else self.val_images,
+                                       progress=self.progress, optimization=optimization, split=split,
+                                       thresholds=not report)
 
     def torch_latency(self, model):
         from export.onnx_export import save_onnx
@@ -106,7 +96,7 @@ class StageTable:
 
         t0 = time.time()
         ev = self.eval_torch(model)
-        rep = self.report_torch(model) if report else None
+        rep = self._report(self.eval_torch(model, report=True)) if report else None
         row = {
             "stage": name, "kind": "torch", "act": str(model.act), "params": count_params(model),
             "gmacs": count_macs(model, self.imgsz) / 1e9, "file": None,
@@ -130,7 +120,8 @@ class StageTable:
 
         t0 = time.time()
         ev = self.eval_graph(path, input_format, channels, names, imgsz, "all" if exact_here else "disable")
-        rep = self.report_graph(path, input_format, channels, names, imgsz, "all" if exact_here else "disable")
+        rep = self._report(self.eval_graph(path, input_format, channels, names, imgsz, "all" if exact_here else "disable",
+                                           report=True))
         row = {
             "stage": name, "kind": "onnx", "act": self.act, "params": params, "gmacs": gmacs, "file": path.name,
             "size_mb": path.stat().st_size / 1e6,
