@@ -336,8 +336,10 @@ def test_every_stage_and_graph_is_reported_on_the_test_split_and_nothing_is_fitt
     assert fp32.report.map50 == pytest.approx(direct.map50, abs=1e-9)
     assert fp32.report.map50_95 == pytest.approx(direct.map, abs=1e-9)
     cpu = b.info.graphs["cpu"]
+    # evaluated as the build did: where U8S8 may saturate (no VNNI) as its Q/DQ reference
+    opt = "disable" if cpu.accuracy.evaluated_as == "qdq-reference" else "all"
     on_val = pipeline.evaluate_graph(tiny_bundle / cpu.file, tiny_data, TINY_IMGSZ, input_format=cpu.input_format,
-                                     channels=cpu.channels, names=b.info.model.names)
+                                     channels=cpu.channels, names=b.info.model.names, optimization=opt)
     assert b.info.thresholds == pytest.approx(dict(on_val.thresholds))
     report = (tiny_bundle / "report.md").read_text()
     assert "| test mAP50 | test mAP50-95 |" in report and "for reporting only" in report
