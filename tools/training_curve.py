@@ -53,6 +53,7 @@ def read_run(run: Path) -> tuple[dict, list[dict]]:
                                     "device")}
     recipe["data"] = (a.get("data") or {}).get("yaml")
     recipe["parent"] = a.get("parent")
+    recipe["hyp"] = a.get("hyp")  # the run's hyperparameters (warm-up, nominal batch, augmentation)
     out = []
     for r in rows:
         out.append({"epoch": int(float(r["epoch"])), "val_map50": _num(r.get("val_map50")),
