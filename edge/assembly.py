@@ -49,6 +49,7 @@ class Assembly:
             self.sender.close(linger_s=0.0)
         for part in (self.metrics, self.detector, self.solver, *self.outputs,
                      *(d for d in getattr(self, "fallbacks", {}).values() if d is not self.detector),
+                     *(d for d in getattr(self, "batch_fallbacks", {}).values() if d is not getattr(self, "batch_detector", None)),
                      getattr(self, "batch_detector", None)):
             if part is not None:
                 try:
@@ -222,19 +223,14 @@ class Assembly:
     def _warm_up(self) -> None:
         """Run every hot-path kernel once (numba loads its cache on the first call; that must not
         land in the measured run or stall the camera threads at start)."""
+        from edge import warmup
         from edge.observation import make_observation
-        from edge.sharpness import frame_stats
         from edge.size import size_score
 
         cam = self.rig.cameras[self.cameras[0]]
         m = cam.model
-        mode = self.cfg.window.sharpness
+        warmup.sharpness(m.width, m.height, (self.cfg.window.sharpness,))
         bgr = np.full((m.height, m.width, 3), 90, np.uint8)
-        for img, layout in ((bgr, "bgr"), (bgr[:, :, 0].copy(), "y"), (bgr[:, :, 0].copy(), "gray")):
-            frame_stats(img, layout, mode)
-            ro = img.copy()
-            ro.flags.writeable = False  # read-only buffers (memory-mapped replays) are another numba type
-            frame_stats(ro, layout, mode)
         for f in sample_frames(self.rig, self.cameras, 2):  # a writable and a read-only frame through the detector
             self.detector.detect([f])
         box = np.array([[m.width * 0.4, m.height * 0.4, m.width * 0.6, m.height * 0.6]])

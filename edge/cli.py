@@ -7,6 +7,7 @@ COMMANDS = {
     "plan": ("edge.commands.plan", "measure the detector and print the rate-scheduling analysis"),
     "receive": ("edge.commands.receive", "a minimal base-station receiver that acknowledges and stores reports"),
     "keys": ("edge.commands.keys", "write a CURVE key pair for the robot-base link"),
+    "warmup": ("edge.commands.warmup", "compile every numba kernel into numba's cache (once, after installing)"),
 }
 
 

@@ -103,6 +103,7 @@ class Daemon(Assembly):
         self.governor = None  # edge.governor.RungGovernor when lower rungs are open to step down to
         self.batch_detector = None  # the rung's batch-N graph, when the batch plan runs on one
         self.fallbacks: dict[str, object] = {}  # rung name -> its detector (the chosen one included)
+        self.batch_fallbacks: dict[str, object] = {}  # rung name -> its batch-N detector (a batch plan's)
         self._governor_warned = False
         # the run's own state
         self.scheduler: Scheduler | None = None
@@ -153,32 +154,60 @@ class Daemon(Assembly):
         graph would take the inference's cores), for :class:`edge.governor.RungGovernor`."""
         rc, a = self.cfg.rate, self.analysis
         lower = [s for s, _ in self.rungs if s[0] * s[1] < size[0] * size[1]]
-        if not (rc.step_down and a.feasible and lower) or self.cfg.detector.graph is not None \
-                or self.batch_detector is not None:  # a batch-N graph's plan: not stepped (docs/daemon.md)
+        if not (rc.step_down and a.feasible and lower) or self.cfg.detector.graph is not None:
             return
         from edge.governor import RungGovernor
 
         names = [f"{size[0]}x{size[1]}"]
         self.fallbacks = {names[0]: self.detector}
-        top = self.detector.graph
+        top, btop = self.detector.graph, None if self.batch_detector is None else self.batch_detector.graph
+        if btop is not None:
+            self.batch_fallbacks = {names[0]: self.batch_detector}
+
+        def same_form(s, like):  # the form that was fastest here is the one to run below (no timing run for it)
+            return [k for k, g in self.bundle.graphs_at(s).items() if g.target == like.target and g.batch == like.batch
+                    and (g.form or g.precision) == (like.form or like.precision)]
+
         for s in lower:
-            # the form that was fastest here is the one to run below (no timing run in the start-up for it)
-            same = [k for k, g in self.bundle.graphs_at(s).items() if g.target == top.target and g.batch == top.batch
-                    and (g.form or g.precision) == (top.form or top.precision)]
             why = f"the form of the rung above ({top.form or top.precision}), for stepping down"
+            same = same_form(s, top)
             det = self.make_detector(s, same[0], pin_reason=why) if same else self.make_detector(s)
-            if list(det.names) != list(self.detector.names):  # one bundle, one model: cannot differ, but a swap must not remap
-                det.close()
+            bdet = None
+            if btop is not None:
+                # a batch plan steps to the lower rung's batch-N graph; a rung without one cannot run
+                # the plan the governor's allowed time is for, so the ladder ends above it
+                bsame = same_form(s, btop) or [k for k, g in self.bundle.graphs_at(s).items() if g.batch == btop.batch]
+                if not bsame:
+                    det.close()
+                    break
+                bdet = self.make_detector(s, bsame[0], pin_reason=f"the batch-{btop.batch} form of the rung above, "
+                                                                  "for stepping down")
+            if list(det.names) != list(self.detector.names) or (bdet is not None and list(bdet.names) != list(det.names)):
+                det.close()  # one bundle, one model: cannot differ, but a swap must not remap
+                if bdet is not None:
+                    bdet.close()
                 break
             name = f"{s[0]}x{s[1]}"
             self.fallbacks[name] = det
+            if bdet is not None:
+                self.batch_fallbacks[name] = bdet
             names.append(name)
         opt = a.plan
         allowed = opt.budget_s / opt.runs_per_period - opt.overhead_s
         self.governor = RungGovernor(names, allowed, window=rc.step_down_window, strikes=rc.step_down_strikes)
-        echo(f"step-down: if a block of {rc.step_down_window} runs has its p95 above {1e3 * allowed:.1f} ms "
+        what = "batches" if btop is not None else "runs"
+        if len(names) < 2:
+            echo(f"step-down: no rung below {names[0]} can run this plan (its batch-{btop.batch} graphs are missing); "
+                 "the run is watched, not stepped" if btop is not None else
+                 f"step-down: no rung below {names[0]} opened; the run is watched, not stepped")
+            return
+
+        def graphs(n):
+            return self.fallbacks[n].graph_key + (f" + {self.batch_fallbacks[n].graph_key}" if btop is not None else "")
+
+        echo(f"step-down: if a block of {rc.step_down_window} {what} has its p95 above {1e3 * allowed:.1f} ms "
              f"{rc.step_down_strikes} times in a row, the detector steps to "
-             + ", then ".join(f"{n} ({self.fallbacks[n].graph_key})" for n in names[1:]))
+             + ", then ".join(f"{n} ({graphs(n)})" for n in names[1:]))
 
     def _conversion_ms(self) -> float:
         if not any(s.info.pixel_format == "nv12" for s in self.camera_streams.values()):
@@ -223,6 +252,8 @@ class Daemon(Assembly):
             if nxt is not None:
                 step = gov.steps[-1]
                 self.detector = self.fallbacks[nxt]  # same model and classes: the pipeline's class map holds
+                if self.batch_detector is not None:
+                    self.batch_detector = self.batch_fallbacks[nxt]
                 log.warning("detector: run p95 %.1f ms above the allowed %.1f ms for %d blocks of %d runs: stepped down "
                             "from rung %s to %s (%s)", step.p95_ms, step.allowed_ms, gov.strikes, gov.window,
                             step.from_rung, step.to_rung, self.detector.graph_key)

@@ -275,6 +275,9 @@ def _step_down(d) -> dict | None:
         det = d.fallbacks.get(st["to"])
         acc = None if det is None else det.graph.accuracy
         st["graph"] = None if det is None else det.graph_key
+        bdet = getattr(d, "batch_fallbacks", {}).get(st["to"])
+        if bdet is not None:
+            st["batch_graph"] = bdet.graph_key
         st["map50"] = None if acc is None else round(acc.map50, 4)
     return out
 
@@ -292,6 +295,7 @@ def format_summary(s: dict) -> str:
                      + f"; {len(lad['rungs'])} rung(s) tried" + (" (pinned)" if lad.get("pinned") else ""))
     for st in (s.get("step_down") or {}).get("steps", []):
         lines.append(f"stepped down at t={st['t_s']:.1f} s from rung {st['from']} to {st['to']} ({st['graph']}"
+                     + (f" + {st['batch_graph']}" if st.get("batch_graph") else "")
                      + (f", val mAP50 {st['map50']:.4f}" if st.get("map50") is not None else "")
                      + f"): run p95 {st['p95_ms']:.1f} ms > allowed {st['allowed_ms']:.1f} ms")
     if det.get("selection"):

@@ -322,3 +322,6 @@ class SyntheticSource(SourceLoader):
                 raise UserError(f"synthetic source: fault target {f.target!r} is not a simulated camera, 'lidar' or 'odometry'")
         path = build_cache(cfg, rig, names, progress=self.progress)
         return SyntheticRunner(cfg, rig, names, path)
+
+
+from sim.warmup import WARMUPS  # noqa: E402,F401  (edge warmup's simulator groups: edge.sources.simulator_warmups)

@@ -116,6 +116,16 @@ def test_edge_plan_and_run_on_the_packaged_bundle_with_a_camera_folder(robot):
     assert s["detector"]["graph_key"] == "reference_640x384"  # pinned, and present in the packaged bundle
 
 
+def test_edge_warmup_on_the_robot_has_no_simulator_group(robot):
+    r = run(robot, "edge", "warmup", "--group", "sim")
+    assert r.returncode == 2
+    line = r.stderr.strip().splitlines()[-1]
+    assert "unknown group(s) sim; the groups here are lidar, sharpness, detector" in line, r.stderr[-2000:]
+    r = run(robot, "edge", "warmup", "--group", "detector")  # the cheapest group; the suite's own tests cover the rest
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "detector" in r.stdout and "done in" in r.stdout, r.stdout
+
+
 def test_a_synthetic_source_without_the_simulator_is_one_line_naming_the_install(robot):
     cfg = _config(robot, [{"kind": "synthetic"}])
     r = run(robot, "edge", "run", "--config", str(cfg), "--duration", "2", "--out", str(robot["tmp"] / "out-syn"))

@@ -52,6 +52,16 @@ def synthetic_source():
     return SyntheticSource
 
 
+def simulator_warmups() -> dict:
+    """The simulator's numba warm-up groups (``sim.source.WARMUPS``: name -> function) for
+    ``edge warmup``; none on an install without the simulator (the robot's)."""
+    try:
+        from sim.source import WARMUPS
+    except ImportError:
+        return {}
+    return dict(WARMUPS)
+
+
 def make_loader(cfg, rig, where: str = "sources", base_dir: Path | None = None, progress: bool = True) -> SourceLoader:
     """The loader for one ``sources[]`` entry (a validated config model)."""
     if isinstance(cfg, SyntheticConfig):

@@ -434,13 +434,64 @@ def test_the_batch_plan_runs_a_batch_graph_when_the_bundle_has_one(kit, tmp_path
     assert dm.analysis.chosen == "batch" and dm.batch_detector.batch == 5 and dm.detector.batch == 1
     assert dm.ladder["batch_graph"] == "fp32_b5" and dm.ladder["rungs"][0]["batch_graph"] == "fp32_b5"
     assert any("batch plan on its batch-5 graph fp32_b5" in line for line in lines)
-    assert dm.governor is None  # a batch graph's plan is not stepped down
+    assert dm.governor is None  # no rung below to step to
     s = dm.run()
     assert s["batch_detector"]["graph_key"] == "fp32_b5" and s["detector"]["graph_key"] == "fp32"
     st = s["stages"]
     # one batch-5 run per period infers all five cameras: the same detections per frame as batch 1
     assert st["frames_inferred"] > 0 and st["f1_detections"] == 2 * st["frames_inferred"]
     assert all(m["inferences"] >= 1 for m in s["cameras"].values()) and s["errors"] == {}
+
+
+def test_a_batch_plan_that_gets_slower_steps_both_graphs_down(kit, tmp_path):
+    """A batch plan on a ladder with batch-5 graphs at every rung: the governor watches the batch
+    runs against the batch plan's allowed time and steps the batch-5 graph and the batch-1 graph
+    (extra slots) down together."""
+    bundle = fixture_bundle(tmp_path, ladder=[(160, 96)], batches=(5,), name="batched-ladder")
+    lines = []
+    cfg_path = make(kit, tmp_path, bundle=bundle, rate={"hz": 1.0, "plan": "batch", "extra": {"enabled": False},
+                                                        "step_down_window": 5, "step_down_strikes": 1})
+    dm = Daemon(load_config(cfg_path), cfg_path.parent, tmp_path / "out", duration_s=7.0, config_path=str(cfg_path),
+                progress=False, install_signals=False)
+    dm.open()
+    dm.plan(echo=lines.append)
+    assert dm.analysis.chosen == "batch" and dm.batch_detector.graph_key == "fp32_b5"
+    assert list(dm.fallbacks) == list(dm.batch_fallbacks) == ["320x192", "160x96"]
+    assert dm.batch_fallbacks["160x96"].graph_key == "fp32_160x96_b5" and dm.fallbacks["160x96"].graph_key == "fp32_160x96"
+    assert any(line.startswith("step-down: if a block of 5 batches") and "160x96 (fp32_160x96 + fp32_160x96_b5)" in line
+               for line in lines), lines
+    plan = dm.analysis.plan
+    assert dm.governor.allowed_s == pytest.approx(plan.budget_s / plan.runs_per_period - plan.overhead_s)
+    dm.governor.allowed_s = 1e-6  # every block is slow: a step after the first 5 batch runs
+    s = dm.run()
+    st = s["step_down"]["steps"]
+    assert len(st) == 1 and st[0]["run"] == 5 and (st[0]["to"], st[0]["graph"], st[0]["batch_graph"]) == (
+        "160x96", "fp32_160x96", "fp32_160x96_b5")
+    assert s["batch_detector"]["graph_key"] == "fp32_160x96_b5" and s["detector"]["graph_key"] == "fp32_160x96"
+    assert s["stages"]["f1_detections"] == 2 * s["stages"]["frames_inferred"] and s["errors"] == {}
+    assert "+ fp32_160x96_b5" in format_summary(s)
+
+
+def test_a_batch_plan_is_not_stepped_to_a_rung_without_batch_graphs(kit, tmp_path):
+    from edge.bundle import write_bundle_json
+
+    bundle = fixture_bundle(tmp_path, ladder=[(160, 96)], batches=(5,), name="batched-top-only")
+    info = json.loads((bundle / "bundle.json").read_text())
+    del info["graphs"]["fp32_160x96_b5"]
+    (bundle / "fp32_160x96_b5.onnx").unlink()
+    write_bundle_json(bundle, info)
+    lines = []
+    cfg_path = make(kit, tmp_path, bundle=bundle, rate={"hz": 1.0, "plan": "batch", "extra": {"enabled": False}})
+    dm = Daemon(load_config(cfg_path), cfg_path.parent, tmp_path / "out", duration_s=1.0, config_path=str(cfg_path),
+                progress=False, install_signals=False)
+    dm.open()
+    try:
+        dm.plan(echo=lines.append)
+        assert dm.analysis.chosen == "batch" and list(dm.fallbacks) == ["320x192"]
+        assert dm.governor is not None and dm.governor.rungs == ["320x192"]  # watched: says so when too slow
+        assert any("no rung below 320x192 can run this plan (its batch-5 graphs are missing)" in line for line in lines)
+    finally:
+        dm.close()
 
 
 def test_round_robin_closes_the_batch_graph(kit, tmp_path):
