@@ -19,6 +19,7 @@ A variant whose bundle is already in ``--work`` (from an interrupted study) is r
 from __future__ import annotations
 
 import argparse
+import json
 import shutil
 import sys
 import tempfile
@@ -91,8 +92,6 @@ def main(argv=None) -> int:
     from earlap.errors import UserError
     from export.build import build
     from models.data import load_data_config
-
-    import json
 
     for p, what in ((a.weights, "--weights"), (a.data, "--data")):
         if not p.is_file():

@@ -32,6 +32,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from earlap.errors import UserError
+
 import yaml
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -65,7 +67,7 @@ def subset_yaml(data: Path, n: int, folder: Path) -> Path:
 
     train = images("train")
     if len(train) < n:
-        raise SystemExit(f"--images {n}: {data} has only {len(train)} training images")
+        raise UserError(f"--images {n}: {data} has only {len(train)} training images")
     (folder / "train.txt").write_text("\n".join(train[:n]) + "\n")
     (folder / "val.txt").write_text("\n".join(images("val")[:2]) + "\n")
     out = folder / "data.yaml"
@@ -126,7 +128,7 @@ def write_block(doc: Path, result_path: Path) -> None:
     result["path"] = os.path.relpath(Path(result_path).resolve(), ROOT)
     text = Path(doc).read_text()
     if BEGIN not in text or END not in text:
-        raise SystemExit(f"{doc}: no {BEGIN} ... {END} block")
+        raise UserError(f"{doc}: no {BEGIN} ... {END} block")
     head, rest = text.split(BEGIN, 1)
     _, tail = rest.split(END, 1)
     Path(doc).write_text(f"{head}{BEGIN}\n{table(result)}\n{END}{tail}")
@@ -146,15 +148,15 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     if a.render:
         if not a.docs:
-            raise SystemExit("--render needs --docs FILE")
+            raise UserError("--render needs --docs FILE")
         write_block(a.docs, a.out)
         return 0
     if a.data is None:
-        raise SystemExit("--data DATA.yaml is required to measure")
+        raise UserError("--data DATA.yaml is required to measure")
     names = [v.strip() for v in a.variants.split(",") if v.strip()]
     bad = [v for v in names if v not in VARIANTS]
     if bad:
-        raise SystemExit(f"--variants: unknown {', '.join(bad)} (known: {', '.join(VARIANTS)})")
+        raise UserError(f"--variants: unknown {', '.join(bad)} (known: {', '.join(VARIANTS)})")
 
     from bench.machine import machine_info
     from edge.isa import host_isa

@@ -22,6 +22,8 @@ import sys
 import time
 from pathlib import Path
 
+from earlap.errors import UserError, run_cli
+
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
@@ -43,12 +45,12 @@ def read_run(run: Path) -> tuple[dict, list[dict]]:
     res, args = run / "results.csv", run / "args.yaml"
     for p in (res, args):
         if not p.is_file():
-            raise SystemExit(f"{run}: no {p.name}; give an edge-models train run folder")
+            raise UserError(f"{run}: no {p.name}; give an edge-models train run folder")
     a = yaml.safe_load(args.read_text()) or {}
     with res.open(newline="") as f:
         rows = list(csv.DictReader(f))
     if not rows or "epoch" not in rows[0] or "val_map50" not in rows[0]:
-        raise SystemExit(f"{res}: no epoch rows with val_map50; is it an edge-models train results.csv?")
+        raise UserError(f"{res}: no epoch rows with val_map50; is it an edge-models train results.csv?")
     recipe = {k: a.get(k) for k in ("cfg", "imgsz", "crop", "optimizer", "lr0", "schedule", "batch", "seed", "epochs", "amp",
                                     "device")}
     recipe["data"] = (a.get("data") or {}).get("yaml")
@@ -119,7 +121,7 @@ def main(argv=None) -> int:
     ap.add_argument("--flat-points", type=float, default=0.5)
     a = ap.parse_args(argv)
     if a.window < 1:
-        raise SystemExit(f"--window {a.window}: must be >= 1")
+        raise UserError(f"--window {a.window}: must be >= 1")
     from earlap.atomic import atomic_write_bytes, atomic_write_text, json_safe
 
     runs, rows, offset = [], [], 0
@@ -134,7 +136,7 @@ def main(argv=None) -> int:
          "title": a.title, "runs": runs, "rows": rows, "flat": flatness(rows, a.window, a.flat_points)}
     for p in (a.json, a.png):
         if p is not None and not p.parent.is_dir():
-            raise SystemExit(f"{p}: folder {p.parent} does not exist")
+            raise UserError(f"{p}: folder {p.parent} does not exist")
     atomic_write_text(a.json, json.dumps(json_safe(d), indent=1) + "\n")
     if a.png is not None:
         atomic_write_bytes(a.png, plot(d))
@@ -145,4 +147,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(run_cli(main))  # a bad run folder or flag is one line, exit 2

@@ -10,6 +10,8 @@ from pathlib import Path
 import pytest
 import yaml
 
+from earlap.errors import UserError
+
 ROOT = Path(__file__).resolve().parents[2]
 
 
@@ -44,7 +46,7 @@ def test_train_speed_block_is_rendered_from_its_json(tmp_path):
     body = (ROOT / "docs/training.md").read_text().split(ts.BEGIN)[1].split(ts.END)[0].strip()
     assert body == text.split(ts.BEGIN)[1].split(ts.END)[0].strip()
     doc.write_text("no markers\n")
-    with pytest.raises(SystemExit, match="no <!-- trainspeed:begin -->"):
+    with pytest.raises(UserError, match="no <!-- trainspeed:begin -->"):
         ts.main(["--out", str(res), "--render", "--docs", str(doc)])
 
 
@@ -56,11 +58,11 @@ def test_train_speed_subset_and_bad_input(tmp_path):
     train = (tmp_path / d["train"]).read_text().split()
     assert len(train) == 4 and train == sorted(train) and all(Path(p).is_file() for p in train)
     assert len((tmp_path / d["val"]).read_text().split()) == 2 and d["nc"] == 2
-    with pytest.raises(SystemExit, match="has only 6 training images"):
+    with pytest.raises(UserError, match="has only 6 training images"):
         ts.subset_yaml(yml, 10, tmp_path)
-    with pytest.raises(SystemExit, match="unknown nope"):
+    with pytest.raises(UserError, match="unknown nope"):
         ts.main(["--data", str(yml), "--out", str(tmp_path / "o.json"), "--variants", "fp32_contiguous,nope"])
-    with pytest.raises(SystemExit, match="--render needs --docs"):
+    with pytest.raises(UserError, match="--render needs --docs"):
         ts.main(["--out", str(tmp_path / "o.json"), "--render"])
     assert not (tmp_path / "o.json").exists()
 
@@ -149,7 +151,11 @@ def test_training_curve_chains_runs_and_says_when_it_is_flat(tmp_path):
     # epochs 15-24 best 0.7251 against 0.721 up to 14 (its epoch 2): 0.41 points < 0.5: flat
     assert d["flat"]["gain_points"] == pytest.approx(0.41, abs=1e-6) and d["flat"]["flat"] is True
     assert d["rows"][0]["val_map50"] is None and d["rows"][1]["val_map50"] == pytest.approx(0.5)
-    with pytest.raises(SystemExit, match="no results.csv"):
+    with pytest.raises(UserError, match="no results.csv"):
         tc.main(["--run", str(tmp_path / "nope"), "--json", str(j)])
-    with pytest.raises(SystemExit, match="does not exist"):
+    with pytest.raises(UserError, match="does not exist"):
         tc.main(["--run", str(tmp_path / "a"), "--json", str(tmp_path / "x" / "c.json")])
+    p = subprocess.run([sys.executable, str(ROOT / "tools" / "training_curve.py"), "--run", str(tmp_path / "nope"),
+                        "--json", str(j)], capture_output=True, text=True)
+    err = p.stderr.strip()
+    assert p.returncode == 2 and "no results.csv" in err and "\n" not in err and "Traceback" not in err
