@@ -194,7 +194,8 @@ class Daemon(Assembly):
             names.append(name)
         opt = a.plan
         allowed = opt.budget_s / opt.runs_per_period - opt.overhead_s
-        self.governor = RungGovernor(names, allowed, window=rc.step_down_window, strikes=rc.step_down_strikes)
+        self.governor = RungGovernor(names, allowed, window=rc.step_down_window, strikes=rc.step_down_strikes,
+                                     probation=rc.step_down_probation)
         what = "batches" if btop is not None else "runs"
         if len(names) < 2:
             echo(f"step-down: no rung below {names[0]} can run this plan (its batch-{btop.batch} graphs are missing); "
@@ -206,7 +207,7 @@ class Daemon(Assembly):
             return self.fallbacks[n].graph_key + (f" + {self.batch_fallbacks[n].graph_key}" if btop is not None else "")
 
         echo(f"step-down: if a block of {rc.step_down_window} {what} has its p95 above {1e3 * allowed:.1f} ms "
-             f"{rc.step_down_strikes} times in a row, the detector steps to "
+             f"{rc.step_down_strikes} times in a row (once, in a rung's first {rc.step_down_probation} blocks), the detector steps to "
              + ", then ".join(f"{n} ({graphs(n)})" for n in names[1:]))
 
     def _conversion_ms(self) -> float:

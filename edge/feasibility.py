@@ -75,6 +75,8 @@ class RateConfig(BaseModel):
                             "detector's run time no longer fits the plan (edge.governor; never back up within a run)")
     step_down_window: int = Field(25, ge=5, description="runs per block the governor judges by their 95th percentile")
     step_down_strikes: int = Field(2, ge=1, description="blocks in a row over the allowed run time before a step down")
+    step_down_probation: int = Field(4, ge=0, description="a rung's first blocks, where one block over the allowed run "
+                                     "time steps down (they test the start-up measurement; 0: off)")
     extra: ExtraConfig = Field(default_factory=ExtraConfig)
 
     @property

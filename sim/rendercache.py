@@ -51,9 +51,10 @@ def default_cache_dir() -> Path:
     return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "earlap" / "synthetic"
 
 
-#: simulator modules that never run while a cache is built (the replay of a built cache): a change
-#: to them does not change what a cache holds, so it must not force a re-render of minutes
-REPLAY_ONLY = frozenset({"source.py"})
+#: simulator modules that never run while a cache is built (the replay of a built cache, the numba
+#: warm-up of `edge warmup`): a change to them does not change what a cache holds, so it must not
+#: force a re-render of minutes
+REPLAY_ONLY = frozenset({"source.py", "warmup.py"})
 
 
 def fingerprint_files() -> list[Path]:

@@ -33,6 +33,7 @@ rate:
   step_down: true               # while running, step to a lower rung when the detector's runs no longer fit the plan
   step_down_window: 25          # runs per block judged by their 95th percentile
   step_down_strikes: 2          # blocks in a row over the allowed run time before a step down
+  step_down_probation: 4        # a rung's first blocks: one block over the allowed time steps down
   stall_after_s: 0.3            # a camera with no frame for this long leaves the cycle
   extra:
     enabled: true               # spare capacity to cameras that see something

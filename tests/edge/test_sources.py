@@ -215,7 +215,7 @@ def test_cache_key_ignores_the_replay_and_the_replay_kernel_is_ready_before_the_
 
     names = [p.name for p in fingerprint_files()]
     assert "render.py" in names and "rendercache.py" in names and "lidar.py" in names
-    assert not set(names) & REPLAY_ONLY and "source.py" in REPLAY_ONLY
+    assert not set(names) & REPLAY_ONLY and {"source.py", "warmup.py"} <= REPLAY_ONLY
     for p in fingerprint_files():
         for node in ast.walk(ast.parse(p.read_text())):
             mods = ([a.name for a in node.names] if isinstance(node, ast.Import)
