@@ -207,6 +207,9 @@ class PlanAnalysis:
     chosen: str
     feasible: bool
     advice: list[str] = field(default_factory=list)
+    # set by edge.rateplan.measure_rung: round robin was measured twice (its first measurement was
+    # infeasible, its median fitting), and each plan kept the measurement with the lower p95
+    remeasured: bool = False
 
     @property
     def guarantee(self) -> bool:
@@ -240,6 +243,8 @@ class PlanAnalysis:
             if name in self.options:
                 mark = "*" if name == self.chosen else " "
                 out.append(f" {mark} {self.options[name].line()}")
+        if self.remeasured:
+            out.append("measured twice (round robin's first p95 did not fit, its median did): each plan's lower p95 kept")
         if self.feasible:
             out.append(f"plan: {self.chosen}; guarantee: true ({self.rate_hz:g} Hz on each of {self.cameras} cameras)")
         else:
@@ -270,6 +275,7 @@ class PlanAnalysis:
             "effective_rate_hz": round(self.effective_rate_hz, 4),
             "options": {k: v.to_dict() for k, v in self.options.items()},
             "advice": list(self.advice),
+            "remeasured": self.remeasured,
         }
 
 

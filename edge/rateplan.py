@@ -221,7 +221,21 @@ def measure_rung(det, frames, n: int, rate_cfg, mode: str, screen_runs: int = SC
     need = min(o.busy_s - o.runs_per_period * (o.latency.bound - o.latency.median) for o in quick.options.values())
     if rate_cfg.measure_runs <= screen_runs or need > 1.25 * quick.plan.budget_s:
         return quick
-    return analyze(latency(0, rate_cfg.measure_runs), n, rate_cfg, mode, (det.width, det.height))
+    lat = latency(0, rate_cfg.measure_runs)
+    full = analyze(lat, n, rate_cfg, mode, (det.width, det.height))
+    rr = full.options.get("round_robin")
+    if rr is None or rr.feasible or rr.runs_per_period * (rr.latency.median + rr.overhead_s) > rr.budget_s:
+        return full
+    # Round robin's tail did not fit but its median did: measure once more and keep, per plan, the
+    # lower p95. A burst of a few seconds on a shared host (steal time, another process) must not
+    # decide the run, least of all hand it to the batch plan, whose gaps vary with whole-batch
+    # latencies; a rung that really does not fit fails both, and one that fits only in the better
+    # of the two is what the governor's probation tests in the run's first blocks.
+    again = latency(0, rate_cfg.measure_runs)
+    lat = {k: min(lat[k], again[k], key=lambda m: m.bound) for k in lat}
+    best = analyze(lat, n, rate_cfg, mode, (det.width, det.height))
+    best.remeasured = True
+    return best
 
 
 @dataclass

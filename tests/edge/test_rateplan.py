@@ -122,3 +122,60 @@ def test_batch_maker_opens_a_batch_detector_only_where_the_rung_has_one(tmp_path
         det.close()
     cfg.detector.graph = "fp32"
     assert make((320, 192), 5) is None  # a pinned graph is the only one run
+
+
+class ScriptedDetector:
+    """A detector on a clock of its own: run ``k`` (counted over every call) of a batch of ``n``
+    takes ``dur(k, n)`` seconds of that clock, so the measurement is exact and machine-free."""
+
+    def __init__(self, dur):
+        self.dur, self.t, self.k = dur, 0.0, 0
+        self.width, self.height = 64, 64
+
+    def detect(self, frames):
+        self.t += self.dur(self.k, len(frames))
+        self.k += 1
+        return [None] * len(frames)
+
+
+def _measure(monkeypatch, det, **rate):
+    import functools
+
+    import edge.rateplan as rp
+    from edge.feasibility import measure_latency
+
+    monkeypatch.setattr(rp, "measure_latency", functools.partial(measure_latency, clock=lambda: det.t))
+    return rp.measure_rung(det, FRAMES, 5, RateConfig(**rate), "strict")
+
+
+# the calls of measure_rung, in order: the screen (batch 1: 2 warm-ups + 5 runs, calls 0-6; batch 5:
+# 7-13), the measurement (batch 1: 14-43; batch 5: 44-73) and, when it happens, the second one
+# (batch 1: 74-103; batch 5: 104-133)
+def test_a_burst_in_the_measurement_does_not_hand_the_run_to_the_batch_plan(monkeypatch):
+    """Round robin at 25 ms a run but 3 runs of its 30 at 50 ms (a burst of steal time): p95 50 ms,
+    5 x 51 ms > the 169.8 ms budget, while the batch (140 ms) fits. Its median fits, so it is
+    measured again; the second measurement, without the burst, keeps round robin."""
+    burst = {20, 30, 40}
+    det = ScriptedDetector(lambda k, n: 0.140 if n == 5 else (0.050 if k in burst else 0.025))
+    a = _measure(monkeypatch, det)
+    assert det.k == 134 and a.remeasured and a.to_dict()["remeasured"] is True
+    assert a.chosen == "round_robin" and a.feasible
+    assert a.options["round_robin"].latency.bound == pytest.approx(0.025)
+    assert any("measured twice" in line for line in a.lines())
+    # without the second measurement the same numbers choose the batch plan
+    from edge.feasibility import LatencyStats, analyze
+    first = {1: LatencyStats(1, [0.050 if k in burst else 0.025 for k in range(14, 44)]), 5: LatencyStats(5, [0.140] * 30)}
+    assert analyze(first, 5, RateConfig(), "strict").chosen == "batch"
+
+
+def test_a_rung_too_slow_in_its_median_or_feasible_at_once_is_measured_once(monkeypatch):
+    slow = ScriptedDetector(lambda k, n: 0.040 * n)  # median 5 x 41 ms > budget: no second look
+    a = _measure(monkeypatch, slow)
+    assert slow.k == 74 and not a.remeasured and not a.feasible
+    fast = ScriptedDetector(lambda k, n: 0.020 * n)
+    a = _measure(monkeypatch, fast)
+    assert fast.k == 74 and not a.remeasured and a.feasible and a.chosen == "round_robin"
+    # both measurements with the burst: still infeasible round robin, the lower p95 of the two kept
+    burst = ScriptedDetector(lambda k, n: 0.200 if n == 5 else (0.050 if k % 10 == 0 else 0.025))
+    a = _measure(monkeypatch, burst)
+    assert burst.k == 134 and a.remeasured and not a.options["round_robin"].feasible
