@@ -176,12 +176,15 @@ class Daemon(Assembly):
             if btop is not None:
                 # a batch plan steps to the lower rung's batch-N graph; a rung without one cannot run
                 # the plan the governor's allowed time is for, so the ladder ends above it
-                bsame = same_form(s, btop) or [k for k, g in self.bundle.graphs_at(s).items() if g.batch == btop.batch]
-                if not bsame:
+                from edge.graphselect import batches_at
+
+                if btop.batch not in batches_at(self.bundle, s):
                     det.close()
                     break
+                bsame = same_form(s, btop)
+                # no graph of the same form: the host's own choice among the rung's batch-N graphs, as at start-up
                 bdet = self.make_detector(s, bsame[0], pin_reason=f"the batch-{btop.batch} form of the rung above, "
-                                                                  "for stepping down")
+                                          "for stepping down") if bsame else self.make_detector(s, batch=btop.batch)
             if list(det.names) != list(self.detector.names) or (bdet is not None and list(bdet.names) != list(det.names)):
                 det.close()  # one bundle, one model: cannot differ, but a swap must not remap
                 if bdet is not None:
@@ -255,8 +258,8 @@ class Daemon(Assembly):
                 self.detector = self.fallbacks[nxt]  # same model and classes: the pipeline's class map holds
                 if self.batch_detector is not None:
                     self.batch_detector = self.batch_fallbacks[nxt]
-                log.warning("detector: run p95 %.1f ms above the allowed %.1f ms for %d blocks of %d runs: stepped down "
-                            "from rung %s to %s (%s)", step.p95_ms, step.allowed_ms, gov.strikes, gov.window,
+                log.warning("detector: run p95 %.1f ms above the allowed %.1f ms for %d block(s) of %d runs: stepped down "
+                            "from rung %s to %s (%s)", step.p95_ms, step.allowed_ms, 1 if step.probation else gov.strikes, gov.window,
                             step.from_rung, step.to_rung, self.detector.graph_key)
             elif gov.exhausted and not self._governor_warned:
                 self._governor_warned = True
