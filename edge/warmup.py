@@ -2,8 +2,9 @@
 
 numba compiles a kernel on its first call and, with ``cache=True`` (every kernel here), stores the
 machine code next to its source (``__pycache__``) or in ``NUMBA_CACHE_DIR``; later processes load
-it in milliseconds. The first start after an install therefore compiles: about a minute and a half
-on a 2-core CPU, the LiDAR range kernel most of it (the warm-up of ``edge run`` does it before any
+it in milliseconds. The first start after an install therefore compiles: 38.6 s of the runtime's
+groups on an idle 2-core Zen 5, the LiDAR range kernel 27.3 s of it
+(bench/results/amd-epyc-2c-24g-03f5c8/warmup_jobs1.json) (the warm-up of ``edge run`` does it before any
 thread starts, but the first mission start still waits for it). ``edge warmup`` does it ahead, at
 install time, and in parallel: the kernels fall into independent groups, and ``--jobs N`` compiles
 N groups at once in separate processes (numba compiles one function on one core).

@@ -6,8 +6,9 @@ import sys
 os.environ.setdefault("OMP_NUM_THREADS", "2")
 os.environ.setdefault("NUMBA_CACHE_DIR", os.path.join(os.path.dirname(__file__), "..", ".venv", "numba-cache"))
 
-# On a fresh checkout numba compiles every kernel on its first call: about 100 s on a 2-core CPU,
-# all of it inside the first test that runs the daemon, while the second core idles (the suite is
+# On a fresh checkout numba compiles every kernel on its first call, all of it inside the first test
+# that runs the daemon (116.6 s cold against 68.7 s with this warm-up on an idle Zen 5:
+# bench/results/amd-epyc-2c-24g-03f5c8/suite_warmup.json), while the second core idles (the suite is
 # one process). `edge warmup` compiles them into the same cache in the background meanwhile; a test
 # that needs a kernel before it is ready compiles it itself, as it would without the warm-up (numba
 # writes its cache files atomically). EARLAP_TEST_WARMUP=0 turns it off.
