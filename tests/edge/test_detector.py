@@ -21,7 +21,7 @@ from earlap.errors import UserError
 from edge.backends.ort import TensorRTOptions, resolve_providers, session_options
 from edge.bundle import file_entry, write_bundle_json
 from edge.detector import Detector
-from edge.graphselect import expected_anchor_count
+from edge.graphselect import SPEED_TIE, expected_anchor_count
 from edge.letterbox import letterbox_geometry
 from edge.postprocess import candidates, nms, postprocess
 from edge.preprocess import Preprocessor, hwc_to_chw_float
@@ -798,10 +798,21 @@ def test_cpu_target_times_every_form_right_for_a_vnni_cpu(forms_bundle):
     # less accurate of two equally fast graphs): among those within 5 % of the fastest median, the
     # most accurate, then fp32 (exact everywhere), then the faster -- the rule of pick_fastest, so
     # two equally accurate INT8 forms within 5 % of each other go to the faster, whichever it is
+    # the medians are recorded rounded to 1 us and this graph runs in tens of us, so which graphs are
+    # within 5 % is read from the recorded statuses (made from the unrounded medians); the rounded
+    # medians must agree with them wherever rounding cannot decide (the rule itself, on exact
+    # timings, is tests/edge/test_graphselect.py)
     fastest = min(r["median_ms"] for r in timed)
-    tied = [r for r in timed if r["median_ms"] <= 1.05 * fastest + 1e-3]
+    tied = [r for r in timed if r["status"] in ("chosen", "as fast, less accurate")]
+    for r in timed:
+        assert r["status"] in ("chosen", "as fast, less accurate", "slower"), r
+        if r["median_ms"] <= SPEED_TIE * (fastest - 5e-4) - 5e-4:
+            assert r in tied, timed
+        if r["median_ms"] > SPEED_TIE * (fastest + 5e-4) + 5e-4:
+            assert r not in tied, timed
     best = max(tied, key=lambda r: (r["map50"], r["precision"] == "fp32", -r["median_ms"]))
     assert det.graph_key == best["key"], timed
+    assert sum(r["status"] == "chosen" for r in timed) == 1
 
 
 def test_an_int8_form_the_bundle_does_not_vouch_for_is_skipped(forms_bundle):
