@@ -62,8 +62,9 @@ def latency_ms(onnx_path, runs: int = 10, threads: int = 2, options: dict | None
 def interleaved_latency(paths: dict[str, str | os.PathLike], runs: int = 10, threads: int = 2,
                         options: dict | None = None, seed: int = 0) -> dict[str, dict]:
     """Time several graphs side by side: one run of each in turn, ``runs`` rounds, so load from
-    other processes hits every graph alike. Returns ``{name: {median_ms, min_ms, cpu_ms, runs}}``
-    (``cpu_ms``: process CPU time per run, all threads: what the run costs whatever the load)."""
+    other processes hits every graph alike. Returns ``{name: {median_ms, min_ms, cpu_ms, runs, times_ms}}``
+    (``cpu_ms``: process CPU time per run, all threads: what the run costs whatever the load;
+    ``times_ms``: each round's wall time, in round order)."""
     from export.onnx_export import ort_session
 
     rng = np.random.default_rng(seed)
@@ -87,7 +88,7 @@ def interleaved_latency(paths: dict[str, str | os.PathLike], runs: int = 10, thr
             ts.append(time.perf_counter() - t0)
             cpu[name].append(time.process_time() - c0)
     return {name: {"median_ms": 1e3 * float(np.median(ts)), "min_ms": 1e3 * float(np.min(ts)),
-                   "cpu_ms": 1e3 * float(np.median(cpu[name])), "runs": len(ts)}
+                   "cpu_ms": 1e3 * float(np.median(cpu[name])), "runs": len(ts), "times_ms": [1e3 * t for t in ts]}
             for name, _, _, _, ts in items}
 
 

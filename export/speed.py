@@ -48,6 +48,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--calib-images", type=int, default=4, help="random calibration frames (default 4)")
     p.add_argument("--work", metavar="DIR", help="keep the graphs here (reused when present)")
     p.add_argument("--out", metavar="FILE.md", help="also write the table to this file")
+    p.add_argument("--json", metavar="FILE.json",
+                   help="also write the measurement (every variant's medians, CPU time per run, the speed-ups, the machine, the command)")
     p.add_argument("--spin", action="store_true",
                    help="let onnxruntime's threads spin-wait (its default; off here: on a loaded machine spinning threads fight the other processes)")
     p.add_argument("--seed", type=int, default=0)
@@ -131,6 +133,42 @@ def table(res: dict, pre_ms: float, base: str, meta: dict) -> str:
     return "\n".join(rows) + "\n"
 
 
+def record(res: dict, pre_ms: float, base: str, meta: dict, argv: list[str]) -> dict:
+    """The JSON record of one ``speed`` run: what ``table`` prints, as numbers, with the machine and the command."""
+    import datetime
+    import os
+    import platform
+
+    import onnxruntime
+
+    from edge.isa import describe as describe_isa
+    from edge.isa import host_isa
+    from export.report import cpu_name
+
+    b, b_cpu = res[base]["median_ms"], res[base]["cpu_ms"]
+    b_e2e = b + (pre_ms if res[base]["float_input"] else 0.0)
+    variants = {}
+    for name, r in res.items():
+        e2e = r["median_ms"] + (pre_ms if r["float_input"] else 0.0)
+        variants[name] = {"median_ms": round(r["median_ms"], 3), "min_ms": round(r["min_ms"], 3), "cpu_ms": round(r["cpu_ms"], 3),
+                          "float_input": bool(r["float_input"]), "frame_to_output_ms": round(e2e, 3),
+                          "speedup": round(b / r["median_ms"], 4), "speedup_cpu_time": round(b_cpu / r["cpu_ms"], 4),
+                          "speedup_frame_to_output": round(b_e2e / e2e, 4),
+                          # the same round's baseline over this graph, per round: load that came and went hit both alike
+                          "speedup_median_of_rounds": round(float(np.median(np.divide(res[base]["times_ms"], r["times_ms"]))), 4),
+                          "times_ms": [round(t, 3) for t in r["times_ms"]]}
+    return {
+        "what": "edge-export speed: the export's graph variants timed interleaved (random weights); speed-ups against the first",
+        "command": "edge-export speed " + " ".join(argv),
+        "date": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
+        "machine": {"cpu": cpu_name(), "arch": platform.machine(), "usable_cpus": len(os.sched_getaffinity(0)),
+                    "isa": sorted(host_isa()), "isa_line": describe_isa(host_isa()), "onnxruntime": onnxruntime.__version__},
+        "baseline": base, "host_preprocess_ms": round(pre_ms, 3),
+        "settings": {k: (list(v) if isinstance(v, tuple) else v) for k, v in meta.items()},
+        "variants": variants,
+    }
+
+
 def run(args) -> int:
     from export.onnx_export import ort_session
     from export.report import interleaved_latency
@@ -158,10 +196,17 @@ def run(args) -> int:
                 "spin": args.spin, **built["info"]}
         text = table(res, pre, names[0], meta)
         print(text)
-        if args.out:
-            from earlap.atomic import atomic_write_text
+        from earlap.atomic import atomic_write_text
 
+        if args.out:
             atomic_write_text(Path(args.out), text)
+        if args.json:
+            import sys
+
+            from earlap.atomic import atomic_write_json
+
+            rec = record(res, pre, names[0], meta, sys.argv[2:])
+            atomic_write_json(Path(args.json), rec)
     finally:
         if tmp is not None:
             tmp.cleanup()

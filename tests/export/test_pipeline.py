@@ -151,3 +151,40 @@ def test_build_makes_its_int8_graphs_through_the_pipeline(tiny_ckpt, tiny_data, 
         ("cpu", "u8s8"), ("cpu", "s8s8"), ("tensorrt", None)]
     assert all(s.image_input and s.channels == "bgr" and s.per_channel for s in made)
     assert [s.fold_first_q for s in made] == [True, False, False]
+
+
+def test_speed_json_records_what_the_table_prints(tmp_path, monkeypatch, make_tiny_model, capsys):
+    """``edge-export speed --json``: every variant's medians and CPU time per run, the speed-ups
+    against the first variant (recomputed here from the recorded rounds), the settings, the machine
+    and the command; the table and the JSON are of the same run."""
+    import json
+
+    from export import speed
+    from export.cli import main
+
+    monkeypatch.setattr(pipeline, "random_model", lambda cfg, nc, seed=0: make_tiny_model().eval())
+    out_md, out_json = tmp_path / "speed.md", tmp_path / "speed.json"
+    argv = ["speed", "--cfg", "yolov5n", "--nc", "2", "--imgsz", "64", "64", "--runs", "3", "--variants", "fp32-silu,fp32-relu",
+            "--work", str(tmp_path / "w"), "--out", str(out_md), "--json", str(out_json)]
+    monkeypatch.setattr("sys.argv", ["edge-export"] + argv)
+    assert main(argv) == 0
+    rec = json.loads(out_json.read_text())
+    assert rec["command"] == "edge-export " + " ".join(argv)
+    assert rec["baseline"] == "fp32-silu" and list(rec["variants"]) == ["fp32-silu", "fp32-relu"]
+    assert rec["settings"]["imgsz"] == [64, 64] and rec["settings"]["runs"] == 3
+    from edge.isa import host_isa
+
+    assert rec["machine"]["usable_cpus"] >= 1 and rec["machine"]["isa"] == sorted(host_isa()) and rec["machine"]["isa_line"]
+    base, relu = rec["variants"]["fp32-silu"], rec["variants"]["fp32-relu"]
+    assert base["speedup"] == 1.0 and base["speedup_median_of_rounds"] == 1.0
+    for v in (base, relu):
+        assert len(v["times_ms"]) == 3 and v["median_ms"] == pytest.approx(float(np.median(v["times_ms"])), abs=2e-3)
+        assert v["min_ms"] == pytest.approx(min(v["times_ms"]), abs=2e-3) and v["cpu_ms"] > 0 and v["float_input"] is True
+    assert relu["speedup"] == pytest.approx(base["median_ms"] / relu["median_ms"], rel=1e-3)
+    assert relu["speedup_cpu_time"] == pytest.approx(base["cpu_ms"] / relu["cpu_ms"], rel=1e-3)
+    ratios = np.array(base["times_ms"]) / np.array(relu["times_ms"])
+    assert relu["speedup_median_of_rounds"] == pytest.approx(float(np.median(ratios)), rel=1e-3)
+    # float-input graphs pay the host conversion in "frame to output"
+    assert relu["frame_to_output_ms"] == pytest.approx(relu["median_ms"] + rec["host_preprocess_ms"], abs=2e-3)
+    assert f"| fp32-relu | {relu['median_ms']:.1f} |" in out_md.read_text()
+    assert "| fp32-relu |" in capsys.readouterr().out
