@@ -52,7 +52,8 @@ def _write_results(path: Path, rows: list[dict]) -> None:
     if not rows:
         return
     s = io.StringIO()
-    w = csv.DictWriter(s, fieldnames=list(rows[0].keys()), lineterminator="\n")
+    fields = list(dict.fromkeys(k for r in rows for k in r))  # every column, in order of first appearance
+    w = csv.DictWriter(s, fieldnames=fields, restval="", lineterminator="\n")
     w.writeheader()
     for r in rows:
         w.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in r.items()})
@@ -176,7 +177,17 @@ def _train(model, data, *, imgsz, epochs, out, batch, crop, optimizer, lr0, sche
         history = list(st["history"])
         last_opt_step = int(st.get("last_opt_step", -1))
         torch.set_rng_state(st["torch_rng"])
-        log.info("resuming %s at epoch %d/%d", out, start_epoch + 1, epochs)
+        # the precision each epoch ran in: rows written before the column existed ran in what the
+        # run last ran in (recorded in its train state), the only precision such code could resume in
+        prev_args = st.get("args") or {}
+        for r in history:
+            r.setdefault("amp", prev_args.get("amp", "off"))
+        changed = [f"{k} {prev_args.get(k)} -> {v}" for k, v in (("amp", amp or "off"), ("device", dev.type),
+                                                                 ("channels_last", bool(channels_last)),
+                                                                 ("world_size", world.world_size))
+                   if k in prev_args and prev_args.get(k) != v]
+        log.info("resuming %s at epoch %d/%d%s", out, start_epoch + 1, epochs,
+                 f" (runtime changed: {', '.join(changed)})" if changed else "")
 
     base_prov = {
         "data": {"yaml": str(cfg.yaml_path.resolve()), "sha256": cfg.sha256, "names": list(cfg.names),
@@ -271,7 +282,7 @@ def _train(model, data, *, imgsz, epochs, out, batch, crop, optimizer, lr0, sche
             mloss, n_img = torch.tensor(s[:3]) / world.world_size, int(round(s[3]))
 
         row = {"epoch": epoch + 1, "train_box": float(mloss[0]), "train_obj": float(mloss[1]),
-               "train_cls": float(mloss[2]), "train_loss": float(mloss.sum())}
+               "train_cls": float(mloss[2]), "train_loss": float(mloss.sum()), "amp": amp or "off"}
         if distill is not None:
             row["train_distill"] = mkd
         do_val = (epoch + 1) % max(1, val_every) == 0 or epoch + 1 == epochs

@@ -60,7 +60,8 @@ def read_run(run: Path) -> tuple[dict, list[dict]]:
     for r in rows:
         out.append({"epoch": int(float(r["epoch"])), "val_map50": _num(r.get("val_map50")),
                     "val_map50_95": _num(r.get("val_map50_95")), "train_loss": _num(r.get("train_loss")),
-                    "lr": _num(r.get("lr_weights")), "epoch_s": _num(r.get("epoch_s"))})
+                    "lr": _num(r.get("lr_weights")), "epoch_s": _num(r.get("epoch_s")),
+                    "amp": r.get("amp") or None})  # the precision the epoch trained in (None: not recorded)
     return recipe, out
 
 
@@ -96,6 +97,12 @@ def plot(d: dict) -> bytes:
     for run in d["runs"][1:]:
         ax.axvline(run["first_epoch"] - 0.5, color="grey", lw=0.8, ls=":")
         ax2.axvline(run["first_epoch"] - 0.5, color="grey", lw=0.8, ls=":")
+    # epochs trained in reduced precision (results.csv's amp column), shaded and named
+    for prec in sorted({r.get("amp") for r in rows} - {None, "off"}):
+        eps = [r["global_epoch"] for r in rows if r.get("amp") == prec]
+        for k, e in enumerate(eps):
+            for a in (ax, ax2):
+                a.axvspan(e - 0.5, e + 0.5, color="C2", alpha=0.08, lw=0, label=f"{prec} autocast" if a is ax and k == 0 else None)
     f = d["flat"]
     ax.set_title(f"{d['title']}: " + ("flat" if f["flat"] else "not flat") +
                  (f" ({f['gain_points']:+.2f} points in the last {f['window']} epochs)" if "gain_points" in f else ""))

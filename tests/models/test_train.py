@@ -87,6 +87,46 @@ def test_short_training_lowers_the_loss(tmp_path):
     assert all(torch.allclose(sd_best[k].float(), sd_res[k].float()) for k in sd_best)
 
 
+def test_each_epoch_records_its_precision_and_a_resume_says_what_changed(tmp_path, caplog):
+    """results.csv has the precision every epoch trained in (``amp``); a resume whose runtime settings
+    differ from the run's (here channels-last, which every CPU has) says so in its log line; rows of
+    a run written before the column existed get the precision the run last ran in."""
+    import logging
+
+    yml = make_dataset(tmp_path, n_train=3, n_val=1)
+    common = [str(c) for c in ["--data", yml, "--cfg", "yolov5n", "--imgsz", *SIZE, "--batch", 3, "--workers", 0,
+                               "--seed", 1, "--threads", 1, "--val-every", 2]]
+    run = tmp_path / "run"
+    assert cli(["train", *common, "--epochs", "1", "--amp", "off", "--out", str(run)]) == 0
+    rows = read_results(run / "results.csv")
+    assert [r["amp"] for r in rows] == ["off"]
+    # an older run's train state: history rows without the column
+    ck = models.load_checkpoint(run / "last.pt")
+    for r in ck.train_state["history"]:
+        del r["amp"]
+    models.save_checkpoint(ck.model, run / "last.pt", provenance=ck.provenance, train_state=ck.train_state, epoch=ck.epoch)
+    with caplog.at_level(logging.INFO, logger="models.train_loop"):
+        assert cli(["train", "--out", str(run), "--resume", "--epochs", "2", "--no-channels-last"]) == 0
+    line = next(r.getMessage() for r in caplog.records if r.getMessage().startswith("resuming"))
+    assert line.endswith("at epoch 2/2 (runtime changed: channels_last True -> False)"), line
+    rows = read_results(run / "results.csv")
+    assert [(r["epoch"], r["amp"]) for r in rows] == [("1", "off"), ("2", "off")]
+    # the same settings again: nothing said
+    caplog.clear()
+    with caplog.at_level(logging.INFO, logger="models.train_loop"):
+        assert cli(["train", "--out", str(run), "--resume", "--epochs", "3", "--no-channels-last"]) == 0
+    line = next(r.getMessage() for r in caplog.records if r.getMessage().startswith("resuming"))
+    assert line.endswith("at epoch 3/3"), line
+
+
+def test_results_csv_keeps_every_column_of_every_row(tmp_path):
+    from models.train_loop import _write_results
+
+    _write_results(tmp_path / "r.csv", [{"epoch": 1, "loss": 0.5}, {"epoch": 2, "loss": 0.25, "amp": "bf16"}])
+    assert read_results(tmp_path / "r.csv") == [{"epoch": "1", "loss": "0.5", "amp": ""},
+                                                {"epoch": "2", "loss": "0.25", "amp": "bf16"}]
+
+
 def test_resume_continues_from_the_saved_epoch(tmp_path, capsys, monkeypatch):
     yml = make_dataset(tmp_path, n_train=6, n_val=2)
     (tmp_path / "hyp.yaml").write_text("nbs: 3\nwarmup_epochs: 1\nscale: 0.1\n")

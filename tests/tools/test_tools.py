@@ -121,16 +121,16 @@ def test_distill_study_builds_both_variants_and_reports_them_on_test(tmp_path):
     assert p.returncode == 2 and "no test split" in err and "\n" not in err and not (tmp_path / "x.json").exists()
 
 
-def _fake_run(folder: Path, maps: list, lr0=0.002):
+def _fake_run(folder: Path, maps: list, lr0=0.002, amp=None):
     folder.mkdir(parents=True)
     (folder / "args.yaml").write_text(yaml.safe_dump({"cfg": "yolov5n", "lr0": lr0, "schedule": "cosine", "epochs": len(maps),
                                                       "data": {"yaml": "d.yaml"}}))
     lines = ["epoch,train_box,train_obj,train_cls,train_loss,val_map50,val_map50_95,lr_bias,lr_weights,lr_bn,"
-             "train_images_per_s,epoch_s"]
+             "train_images_per_s,epoch_s" + (",amp" if amp else "")]
     for i, m in enumerate(maps):
         v = "nan" if m is None else f"{m:.6g}"
         v95 = "nan" if m is None else f"{m / 2:.6g}"
-        lines.append(f"{i + 1},0.05,0.006,0.01,{0.07 - 0.001 * i:.6g},{v},{v95},0.01,0.002,0.002,12,200")
+        lines.append(f"{i + 1},0.05,0.006,0.01,{0.07 - 0.001 * i:.6g},{v},{v95},0.01,0.002,0.002,12,200" + (f",{amp}" if amp else ""))
     (folder / "results.csv").write_text("\n".join(lines) + "\n")
 
 
@@ -138,7 +138,7 @@ def test_training_curve_chains_runs_and_says_when_it_is_flat(tmp_path):
     tc = _tool("training_curve")
     rising = [None, 0.50, None, 0.55, None, 0.60, None, 0.65, None, 0.70, None, 0.72]
     _fake_run(tmp_path / "a", rising)
-    _fake_run(tmp_path / "b", [None, 0.721, None, 0.722, None, 0.724, None, 0.723, None, 0.725, None, 0.7251])
+    _fake_run(tmp_path / "b", [None, 0.721, None, 0.722, None, 0.724, None, 0.723, None, 0.725, None, 0.7251], amp="bf16")
     j, png = tmp_path / "c.json", tmp_path / "c.png"
     assert tc.main(["--run", str(tmp_path / "a"), "--json", str(j), "--png", str(png)]) == 0
     d = json.loads(j.read_text())
@@ -151,6 +151,8 @@ def test_training_curve_chains_runs_and_says_when_it_is_flat(tmp_path):
     # epochs 15-24 best 0.7251 against 0.721 up to 14 (its epoch 2): 0.41 points < 0.5: flat
     assert d["flat"]["gain_points"] == pytest.approx(0.41, abs=1e-6) and d["flat"]["flat"] is True
     assert d["rows"][0]["val_map50"] is None and d["rows"][1]["val_map50"] == pytest.approx(0.5)
+    # the precision of each epoch where the run recorded it (results.csv's amp column)
+    assert {r["amp"] for r in d["rows"][:12]} == {None} and {r["amp"] for r in d["rows"][12:]} == {"bf16"}
     with pytest.raises(UserError, match="no results.csv"):
         tc.main(["--run", str(tmp_path / "nope"), "--json", str(j)])
     with pytest.raises(UserError, match="does not exist"):
