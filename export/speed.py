@@ -10,6 +10,7 @@ Markdown table of graph-only and "frame to output" latency (docs/export.md, "spe
 from __future__ import annotations
 
 import argparse
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -196,17 +197,12 @@ def run(args) -> int:
                 "spin": args.spin, **built["info"]}
         text = table(res, pre, names[0], meta)
         print(text)
-        from earlap.atomic import atomic_write_text
+        from earlap.atomic import atomic_write_json, atomic_write_text
 
         if args.out:
             atomic_write_text(Path(args.out), text)
         if args.json:
-            import sys
-
-            from earlap.atomic import atomic_write_json
-
-            rec = record(res, pre, names[0], meta, sys.argv[2:])
-            atomic_write_json(Path(args.json), rec)
+            atomic_write_json(Path(args.json), record(res, pre, names[0], meta, sys.argv[2:]))
     finally:
         if tmp is not None:
             tmp.cleanup()
