@@ -180,10 +180,20 @@ def test_speed_json_records_what_the_table_prints(tmp_path, monkeypatch, make_ti
     for v in (base, relu):
         assert len(v["times_ms"]) == 3 and v["median_ms"] == pytest.approx(float(np.median(v["times_ms"])), abs=2e-3)
         assert v["min_ms"] == pytest.approx(min(v["times_ms"]), abs=2e-3) and v["cpu_ms"] > 0 and v["float_input"] is True
-    assert relu["speedup"] == pytest.approx(base["median_ms"] / relu["median_ms"], rel=1e-3)
-    assert relu["speedup_cpu_time"] == pytest.approx(base["cpu_ms"] / relu["cpu_ms"], rel=1e-3)
-    ratios = np.array(base["times_ms"]) / np.array(relu["times_ms"])
-    assert relu["speedup_median_of_rounds"] == pytest.approx(float(np.median(ratios)), rel=1e-3)
+    # The speed-ups are made from the unrounded timings, the file keeps timings to 1 us: on a
+    # 64x64 graph of ~0.5 ms that rounding alone moves a ratio by ~0.2 %, so each recorded ratio
+    # must lie within what the rounded numerator and denominator allow (+-0.5 us each, and the
+    # ratio's own rounding to 1e-4), not within a fixed relative bound of their quotient.
+    def within_rounding(ratio, num, den):
+        num, den = np.asarray(num, float), np.asarray(den, float)
+        lo, hi = np.median((num - 5e-4) / (den + 5e-4)), np.median((num + 5e-4) / (den - 5e-4))
+        return lo - 5e-5 <= ratio <= hi + 5e-5
+
+    assert within_rounding(relu["speedup"], base["median_ms"], relu["median_ms"])
+    assert within_rounding(relu["speedup_cpu_time"], base["cpu_ms"], relu["cpu_ms"])
+    assert within_rounding(relu["speedup_median_of_rounds"], base["times_ms"], relu["times_ms"])
+    # and a ratio that the rounded timings cannot give is refused (the check can fail)
+    assert not within_rounding(relu["speedup"] * 1.05, base["median_ms"], relu["median_ms"])
     # float-input graphs pay the host conversion in "frame to output"
     assert relu["frame_to_output_ms"] == pytest.approx(relu["median_ms"] + rec["host_preprocess_ms"], abs=2e-3)
     assert f"| fp32-relu | {relu['median_ms']:.1f} |" in out_md.read_text()
