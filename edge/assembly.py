@@ -161,7 +161,8 @@ class Assembly:
         cfg, rig = self.cfg, self.rig
         w, fr = cfg.window, cfg.filters.range
         windows = {c: FrameWindow(w.capacity, w.max_age_s) for c in self.cameras}
-        poses = PoseHistory(cfg.poses.capacity, cfg.poses.max_gap_s, cfg.poses.max_extrapolation_s)
+        poses = PoseHistory(cfg.poses.capacity, cfg.poses.max_gap_s, cfg.poses.max_extrapolation_s,
+                            stall_s=cfg.poses.stall_s)
         scans = ScanBuffer(fr.scans_kept, stall_s=fr.lidar_stall_s)
         self.intake = Intake(windows, poses, scans, list(self.camera_streams.values()) + self.other_streams,
                              sharpness=w.sharpness, count=self.count, nice=cfg.threads.intake_nice)
@@ -177,7 +178,7 @@ class Assembly:
         self.pipeline = Pipeline(rig, filters=cfg.filters, cls_map=self.cls_map, thr_cat=self.thr_cat, poses=poses,
                                  scans=scans, finders=finders, f2=ColorFilter(cfg.filters.color),
                                  f3=Reconciler(cfg.filters.reconciler, solver=self.solver), f4=CommsFilter(cfg.filters.comms),
-                                 count=self.count, cpu=self.cpu, observer=self.gt_score)
+                                 count=self.count, cpu=self.cpu, observer=self.gt_score, pose_wait_s=cfg.poses.wait_s)
 
     def _open_outbox(self) -> None:
         """An existing outbox is checked now (schema, integrity); a new one is created when the run

@@ -115,6 +115,10 @@ class PosesSection(_Model):
     capacity: int = Field(4096, ge=16)
     max_gap_s: float = Field(0.5, gt=0)
     max_extrapolation_s: float = Field(0.1, ge=0)
+    wait_s: float = Field(0.5, ge=0, le=10, description="the longest a detection waits for the odometry of its time "
+                          "when that may still arrive (the odometry thread fell behind the camera's); 0: never wait")
+    stall_s: float = Field(1.0, gt=0, le=10, description="an odometry stream silent this long is a dropout: detections "
+                           "stop waiting for its poses until it delivers again")
 
 
 class OutboxSection(_Model):

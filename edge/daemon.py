@@ -455,6 +455,7 @@ class Daemon(Assembly):
         if stuck:
             self.count("stuck_streams", len(stuck), detail=f"stream(s) {', '.join(stuck)} did not stop (blocked driver); left behind")
         self.intake.scans.close()  # a pipeline waiting for a scan that no stream will deliver now
+        self.intake.poses.close()  # ... or for a pose
         if pipe is not None:
             pipe.join(timeout=60)
         flushed = None

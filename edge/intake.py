@@ -76,6 +76,11 @@ class ScanBuffer:
             self._closed = True
             self._cond.notify_all()
 
+    @property
+    def closed(self) -> bool:
+        """Whether :meth:`close` was called (the run is stopping)."""
+        return self._closed
+
     def _nearest(self, stamp: float, max_age_s: float) -> Scan | None:
         best = None
         for s in self._scans:
@@ -188,9 +193,12 @@ class Intake:
     def start(self, streams: list[Stream], stop: threading.Event, cpu=NO_CPU) -> list[tuple[Stream, threading.Thread]]:
         """One :meth:`pump` thread per stream, started. The scan buffer learns that a LiDAR stream
         runs before its thread does: a frame that reaches the pipeline before the LiDAR thread got
-        a core still waits for its scan (on a loaded machine that thread can start late)."""
+        a core still waits for its scan (on a loaded machine that thread can start late); the
+        pose history learns the same of an odometry stream."""
         if any(s.info.kind == "lidar" for s in streams):
             self.scans.started()
+        if any(s.info.kind == "odometry" for s in streams) and hasattr(self.poses, "started"):
+            self.poses.started()  # the same for the odometry: a frame may wait for its pose
         threads = []
         for s in streams:
             t = threading.Thread(target=self.pump, args=(s, stop, cpu), name=f"source:{s.info.name}", daemon=True)
@@ -231,4 +239,6 @@ class Intake:
         finally:
             if info.kind == "lidar":
                 self.scans.ended()
+            elif info.kind == "odometry" and hasattr(self.poses, "ended"):
+                self.poses.ended()
             cpu.finish()

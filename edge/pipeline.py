@@ -83,8 +83,10 @@ class Pipeline:
     ``cpu``: ``add(component, seconds)`` per stage (``edge.metrics.CpuMeter``)."""
 
     def __init__(self, rig, *, filters, cls_map: np.ndarray, thr_cat: np.ndarray, poses, scans, finders: dict,
-                 f2, f3, f4, count: Callable[..., None], cpu=NO_CPU, observer: StageObserver | None = None):
+                 f2, f3, f4, count: Callable[..., None], cpu=NO_CPU, observer: StageObserver | None = None,
+                 pose_wait_s: float = 0.0):
         self.rig = rig
+        self.pose_wait_s = float(pose_wait_s)
         self.filters = filters
         self.cls_map = cls_map
         self.thr_cat = thr_cat
@@ -141,8 +143,13 @@ class Pipeline:
         if len(keep) == 0:
             return []
         T_wb = self.poses.lookup(dets.stamp)
+        if T_wb is None and self.pose_wait_s > 0 and self.poses.wait_for(dets.stamp, self.pose_wait_s):
+            T_wb = self.poses.lookup(dets.stamp)  # the odometry had fallen behind the camera
         if T_wb is None:
-            self.count("no_pose", len(keep), detail=f"no odometry at {dets.stamp:.3f} (camera {cam})")
+            # a frame still in flight when the run stopped: its pose will not come, and that is the
+            # stop, not a fault of the odometry (counted apart, so a clean run reads clean)
+            key = "no_pose_at_stop" if getattr(self.poses, "closed", False) else "no_pose"
+            self.count(key, len(keep), detail=f"no odometry at {dets.stamp:.3f} (camera {cam})")
             return []
         ranges = self._ranges(cam, dets.stamp, dets.boxes[keep], T_wb)
         t2 = time.thread_time()
@@ -194,7 +201,8 @@ class Pipeline:
         rcfg = self.filters.range
         scan = self.scans.nearest(stamp, rcfg.max_scan_age_s, wait_s=rcfg.scan_wait_s)
         if scan is None:
-            self.count("no_scan", detail=f"no LiDAR scan within {rcfg.max_scan_age_s} s of {stamp:.3f}")
+            key = "no_scan_at_stop" if getattr(self.scans, "closed", False) else "no_scan"  # (as no_pose_at_stop)
+            self.count(key, detail=f"no LiDAR scan within {rcfg.max_scan_age_s} s of {stamp:.3f}")
             return None
         try:
             pts = compensate(scan.points, scan.stamp, stamp, T_wb, self.poses, self._T_bl)

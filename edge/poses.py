@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import math
 import threading
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -99,7 +100,8 @@ class PoseHistoryConfig:
 class PoseHistory:
     """A bounded, sorted, thread-safe history of ``T_world_base`` by timestamp (see module doc)."""
 
-    def __init__(self, capacity: int = 4096, max_gap_s: float = 0.5, max_extrapolation_s: float = 0.1):
+    def __init__(self, capacity: int = 4096, max_gap_s: float = 0.5, max_extrapolation_s: float = 0.1, *,
+                 stall_s: float = 1.0, clock=time.monotonic):
         if int(capacity) < 2:
             raise ValueError("PoseHistory capacity must be >= 2")
         if not (max_gap_s > 0 and max_extrapolation_s >= 0):
@@ -115,7 +117,14 @@ class PoseHistory:
         self._q = np.zeros((n, 4), np.float64)
         self._start = 0
         self._end = 0
-        self._lock = threading.Lock()
+        self._lock = threading.Condition()
+        # the odometry stream, as the intake reports it (for wait_for): whether one runs, since
+        # when it delivered last, whether it ended, and whether the history was closed (shutdown)
+        self._clock = clock
+        self.stall_s = float(stall_s)
+        self._live_since: float | None = None
+        self._ended = False
+        self._closed = False
         self.rejected = {"non_finite": 0, "not_rotation": 0, "too_old": 0}
         self.misses = {"before": 0, "after": 0, "gap": 0, "empty": 0}
 
@@ -164,7 +173,65 @@ class PoseHistory:
                 return False
             q = q / nq
         with self._lock:
-            return self._insert(stamp, p, q)
+            ok = self._insert(stamp, p, q)
+            self._live_since = self._clock()
+            self._lock.notify_all()
+            return ok
+
+    # ------------------------------------------------------------------- the stream's state
+    def started(self) -> None:
+        """An odometry stream runs (its thread started): :meth:`wait_for` may wait for it."""
+        with self._lock:
+            self._live_since = self._clock()
+            self._ended = False
+
+    def ended(self) -> None:
+        """The odometry stream ended: no pose will come."""
+        with self._lock:
+            self._ended = True
+            self._lock.notify_all()
+
+    def close(self) -> None:
+        """Wake every waiter for good (shutdown)."""
+        with self._lock:
+            self._closed = True
+            self._lock.notify_all()
+
+    @property
+    def closed(self) -> bool:
+        """Whether :meth:`close` was called (the run is stopping)."""
+        return self._closed
+
+    def may_still_come(self, stamp: float) -> bool:
+        """Whether a pose at or after ``stamp`` can still arrive (see :meth:`wait_for`)."""
+        with self._lock:
+            return self._may_come(float(stamp), self._clock())
+
+    def _may_come(self, stamp: float, now: float) -> bool:
+        newest = self._t[self._end - 1] if self._end > self._start else -math.inf
+        live = self._live_since is not None and not self._ended and now - self._live_since < self.stall_s
+        return not self._closed and live and newest < stamp
+
+    def wait_for(self, stamp: float, wait_s: float) -> bool:
+        """Wait until a pose at or after ``stamp`` is in the history; False when none came.
+
+        A frame can reach the pipeline before the odometry sample of its time does: the
+        odometry thread runs at a lower priority, and on a loaded computer (or at start-up,
+        before its first sample) it falls behind by tens of milliseconds. Like
+        :class:`edge.intake.ScanBuffer`, this waits only while such a pose can still come: an
+        odometry stream runs (:meth:`started`), has not ended, has delivered within ``stall_s``
+        (an odometry dropout is not waited out), and the history was not closed. ``wait_s`` caps
+        the wait. Without an odometry stream it returns at once."""
+        stamp = float(stamp)
+        deadline = time.monotonic() + max(0.0, float(wait_s))
+        with self._lock:
+            while True:
+                if self._end > self._start and self._t[self._end - 1] >= stamp:
+                    return True
+                left = deadline - time.monotonic()
+                if left <= 0 or not self._may_come(stamp, self._clock()):
+                    return False
+                self._lock.wait(min(left, max(self.stall_s / 4, 0.01)))
 
     def _insert(self, stamp, p, q) -> bool:
         s, e = self._start, self._end

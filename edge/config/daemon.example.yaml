@@ -185,6 +185,8 @@ poses:                          # odometry history (edge.poses)
   capacity: 4096
   max_gap_s: 0.5
   max_extrapolation_s: 0.1
+  wait_s: 0.5                   # the longest a detection waits for the odometry of its time (the odometry thread fell behind)
+  stall_s: 1.0                  # odometry silent this long is a dropout: detections stop waiting for its poses
 
 outbox:
   path: outbox.db               # relative to --out

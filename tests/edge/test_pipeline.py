@@ -49,7 +49,7 @@ def world():
     return rig, pts, np.asarray(box, np.float64), float(truth)
 
 
-def make_pipeline(rig, *, observer=None, poses=True, lidar=True, color=False):
+def make_pipeline(rig, *, observer=None, poses=True, lidar=True, color=False, pose_wait_s=0.0):
     filters = FiltersSection(color=ColorFilterConfig(enabled=color), comms=CommsConfig(min_observations=1))
     ph = PoseHistory()
     if poses:
@@ -63,7 +63,7 @@ def make_pipeline(rig, *, observer=None, poses=True, lidar=True, color=False):
     thr = np.full(len(names), 0.25)
     p = Pipeline(rig, filters=filters, cls_map=cls_map, thr_cat=thr, poses=ph, scans=scans, finders=finders,
                  f2=ColorFilter(filters.color), f3=Reconciler(filters.reconciler), f4=CommsFilter(filters.comms),
-                 count=count, observer=observer)
+                 count=count, observer=observer, pose_wait_s=pose_wait_s)
     return p, scans, count
 
 
@@ -108,6 +108,15 @@ def test_what_the_pipeline_cannot_use_is_counted_not_raised(world):
     assert p.counts.f3 == 1 and count.counts == {"no_scan": 1}
     (obj,) = p.f3.objects.values()
     assert obj.n_range_obs == 0
+    # the same for a frame still in flight when the run stopped: counted apart (the stop, not a fault)
+    p, scans, count = make_pipeline(rig, poses=False)
+    p.poses.close()
+    p.process("front", *frame_and_dets(rig, box))
+    assert count.counts == {"no_pose_at_stop": 1}
+    p, scans, count = make_pipeline(rig)
+    scans.close()
+    p.process("front", *frame_and_dets(rig, box))
+    assert p.counts.f3 == 1 and count.counts == {"no_scan_at_stop": 1}
     # a frame the detector rejected
     wframe, _ = frame_and_dets(rig, box)
     p.process("front", wframe, None)
@@ -192,3 +201,20 @@ def test_choose_rung_releases_the_detector_it_was_measuring_when_measuring_fails
         choose_rung([((64, 64), None), ((32, 32), None)], first, lambda size: second, frames,
                     RateConfig(warmup_runs=0, measure_runs=5), "strict", echo=lambda line: None)
     assert second.closed and not first.closed  # the caller's own detector stays the caller's
+
+
+def test_a_frame_ahead_of_the_odometry_waits_for_its_pose(world):
+    """The odometry thread fell behind: the frame's pose comes 50 ms after the frame reached the
+    pipeline. With poses.wait_s the detection is placed; without, it is lost (no_pose)."""
+    import threading
+
+    rig, pts, box, _ = world
+    for wait, want in ((30.0, {}), (0.0, {"no_pose": 1})):
+        p, scans, count = make_pipeline(rig, poses=False, lidar=False, pose_wait_s=wait)
+        p.poses.started()
+        p.poses.add(0.3, np.eye(4))  # the newest pose is 0.2 s older than the frame (beyond 0.1 s)
+        late = threading.Timer(0.05, lambda ph=p.poses: ph.add(0.6, np.eye(4)))
+        late.start()
+        p.process("front", *frame_and_dets(rig, box, stamp=0.5))
+        late.join()
+        assert count.counts == want and p.counts.f3 == (1 if not want else 0)

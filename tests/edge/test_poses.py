@@ -162,3 +162,55 @@ def test_concurrent_add_and_lookup():
         t.join()
     assert not errors
     assert len(h) == 500
+
+
+def _pose(x):
+    return make_transform(np.eye(3), [x, 0.0, 0.0])
+
+
+def test_knows_whether_a_pose_may_still_come():
+    """Decided by what the odometry stream did (an injected clock), not by how fast a thread ran."""
+    t = [0.0]
+    h = PoseHistory(stall_s=1.0, clock=lambda: t[0])
+    assert not h.may_still_come(1.0)  # no odometry stream: nothing to wait for
+    assert h.wait_for(1.0, 30.0) is False  # ... and it returns at once
+    h.started()
+    t[0] = 0.9
+    assert h.may_still_come(1.0)  # started, silent 0.9 s: its first sample may still come
+    t[0] = 1.01
+    assert not h.may_still_come(1.0)  # silent for the stall time: a dropout, not waited out
+    h.add(0.5, _pose(0.5))
+    assert h.may_still_come(1.0)  # delivering again; the pose of 1.0 is not there yet
+    h.add(1.0, _pose(1.0))
+    assert not h.may_still_come(1.0) and h.wait_for(1.0, 0.0)  # it is there
+    assert h.may_still_come(1.2)
+    h.ended()
+    assert not h.may_still_come(1.2)
+    h.started()
+    h.close()
+    assert not h.may_still_come(1.2)
+
+
+def test_a_frame_waits_for_the_pose_of_its_time():
+    """A camera frame that reached the pipeline before the odometry of its time: the pose history
+    waits until it comes (as ScanBuffer waits for a sweep), then the lookup interpolates."""
+    h = PoseHistory(max_gap_s=2.0, max_extrapolation_s=0.1, stall_s=60.0)
+    h.started()
+    h.add(0.0, _pose(0.0))
+    assert h.lookup(0.5) is None  # 0.5 s ahead of the newest pose: beyond the extrapolation
+    late = threading.Timer(0.05, lambda: h.add(1.0, _pose(1.0)))
+    late.start()
+    assert h.wait_for(0.5, 30.0)
+    assert h.lookup(0.5)[0, 3] == pytest.approx(0.5)
+    assert h.wait_for(0.2, 30.0)  # already there: no wait
+    # close() wakes a waiter for good, with False
+    out = []
+    waiter = threading.Thread(target=lambda: out.append(h.wait_for(5.0, 60.0)))
+    waiter.start()
+    h.close()
+    waiter.join(timeout=30.0)
+    assert not waiter.is_alive() and out == [False]
+    # wait_s caps the wait: a live stream that never delivers the stamp
+    h2 = PoseHistory(stall_s=60.0)
+    h2.started()
+    assert h2.wait_for(1.0, 0.05) is False

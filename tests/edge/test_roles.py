@@ -262,9 +262,9 @@ def test_detector_and_mapper_as_two_edge_run_processes(kit, tmp_path):
     m = json.loads((tmp_path / "mapper" / "summary.json").read_text())
     assert d["role"] == "detector" and d["reports"]["outbox"] is None and not (tmp_path / "detector" / "outbox.db").exists()
     sent = d["split"]["observations_sent"]
-    # every detection f2 kept is sent, less those with no odometry at their stamp (counted; on a
-    # loaded machine the odometry thread can fall a few samples behind)
-    assert sent == d["stages"]["f2_kept"] - d["errors"].get("no_pose", 0) > 0 and d["split"]["observations_dropped"] == 0
+    # every detection f2 kept is sent, less those with no odometry at their stamp (counted: a
+    # frame still in flight at the stop, or an odometry sample later than poses.wait_s)
+    assert sent == d["stages"]["f2_kept"] - d["errors"].get("no_pose", 0) - d["errors"].get("no_pose_at_stop", 0) > 0 and d["split"]["observations_dropped"] == 0
     assert m["role"] == "mapper" and m["stopped_by"] == "detector_end"
     assert m["split"]["observations"] == sent == m["split"]["end"]["observations"] and m["split"]["bad_messages"] == 0
     assert m["stages"]["f3_observations"] > 0 and m["stages"]["f4_reports"] >= m["stages"]["f3_objects"] >= 1
@@ -318,7 +318,7 @@ def test_detector_and_mapper_over_ros2_give_the_reports_of_one_pipeline(kit, tmp
     ds, ms = d["split"], m["split"]
     assert ds["transport"] == "ros2" and ds["topic"] == topic and ds["end_delivered"] is True
     sent = ds["observations_sent"]
-    assert sent == d["stages"]["f2_kept"] - d["errors"].get("no_pose", 0) > 0 and ds["observations_dropped"] == 0
+    assert sent == d["stages"]["f2_kept"] - d["errors"].get("no_pose", 0) - d["errors"].get("no_pose_at_stop", 0) > 0 and ds["observations_dropped"] == 0
     assert m["stopped_by"] == "detector_end" and ms["transport"] == "ros2" and ms["end"]["observations"] == sent
     assert ms["observations"] == sent and ms["lost"] == 0 and ms["bad_messages"] == 0 and ms["first_number"] == 1
     decoded = [decode_numbered(f) for f in heard]
