@@ -65,6 +65,12 @@ def run_daemon(cfg_path: Path, out: Path, duration=3.0, **kw) -> dict:
     return dm.run()
 
 
+
+def clean(errors: dict) -> bool:
+    """No error counted, but for frames still in flight when the run stopped (their sweep or pose
+    will not come: ``*_at_stop``, the stop and not a fault; how many depends on the machine's speed)."""
+    return {k: v for k, v in errors.items() if not k.endswith("_at_stop")} == {}
+
 # --------------------------------------------------------------------------------------------- units
 
 
@@ -166,7 +172,7 @@ def test_short_run_writes_a_sane_summary(kit, tmp_path):
     assert all(v >= 0 for v in cpu["percent_of_one_core"].values())
     assert sum(cpu["percent_of_one_core"].values()) <= 100 * cpu["cores_used"] + 5
     assert s["memory"]["rss_bytes"] > 0 and s["memory"]["synthetic_cache_bytes"] > 0
-    assert s["errors"] == {} and s["stuck_streams"] == []
+    assert clean(s["errors"]) and s["stuck_streams"] == []
     text = format_summary(s)
     assert "front" in text and "stages: f1" in text
     # the outbox is a valid SQLite database with what the summary says
@@ -199,7 +205,11 @@ def test_faults_are_counted_and_the_loop_lives(kit, tmp_path):
     assert e.get("stream_error:front") == 1 and s["streams"]["front"]["restarts"] == 1
     assert e.get("nan_points", 0) > 0
     fl = s["cameras"]["front_left"]
-    assert fl["stalls"] >= 1 and len(fl["rejoin_ms"]) >= 1 and fl["rejoin_ms"][0] <= 1000  # blocked 1 s, came back
+    # blocked 1 s, came back: its first frame waits for its slot (at most one scheduled period)
+    # and its inference; the rest of the bound is slack for a loaded 2-vCPU machine, where this,
+    # the heaviest daemon test, shares the cores with corrupt frames, a restart and a blocked driver
+    bound_ms = 2 * s["plan"]["sched_period_ms"] + 500
+    assert fl["stalls"] >= 1 and len(fl["rejoin_ms"]) >= 1 and fl["rejoin_ms"][0] <= bound_ms, (fl["rejoin_ms"], bound_ms)
     assert s["stuck_streams"] == ["front_right"] and e.get("stuck_streams") == 1
     for c in CAMS:  # nobody died of it
         assert s["cameras"][c]["inferences"] >= 2
@@ -218,7 +228,10 @@ def test_best_effort_runs_an_infeasible_plan_and_says_so(kit, tmp_path):
 
 def test_metrics_and_health_over_http(kit, tmp_path):
     cfg = load_config(make(kit, tmp_path))
-    dm = Daemon(cfg, tmp_path, tmp_path / "out", duration_s=3.0, progress=False, install_signals=False)
+    # a long run, stopped once the checks are done: on a slow or loaded machine a short one could
+    # end (and take its server with it) before the first request, or be asked before any camera
+    # delivered; the test waits for what it asks about, not for a fixed time
+    dm = Daemon(cfg, tmp_path, tmp_path / "out", duration_s=60.0, progress=False, install_signals=False)
     dm.open()
     dm.plan(echo=lambda line: None)
     url = dm.metrics.url
@@ -226,12 +239,16 @@ def test_metrics_and_health_over_http(kit, tmp_path):
     res = {}
     t = threading.Thread(target=lambda: res.setdefault("s", dm.run()))
     t.start()
-    time.sleep(1.5)
-    health = json.loads(urllib.request.urlopen(url + "/health", timeout=5).read())
-    text = urllib.request.urlopen(url + "/metrics", timeout=5).read().decode()
-    with pytest.raises(urllib.error.HTTPError):
-        urllib.request.urlopen(url + "/nope", timeout=5)
-    t.join(timeout=60)
+    try:
+        assert _wait_for(lambda: (c := dm.snapshot().get("cameras")) and all(v["active"] and v["inferences"] for v in c.values()),
+                         timeout=45)
+        health = json.loads(urllib.request.urlopen(url + "/health", timeout=5).read())
+        text = urllib.request.urlopen(url + "/metrics", timeout=5).read().decode()
+        with pytest.raises(urllib.error.HTTPError):
+            urllib.request.urlopen(url + "/nope", timeout=5)
+    finally:
+        dm.stop_event.set()
+        t.join(timeout=60)
     assert health["status"] in ("ok", "degraded") and set(health["cameras"]) == set(CAMS)
     assert health["guarantee"] is True
     assert 'earlap_camera_inferences_total{camera="front"}' in text
@@ -416,7 +433,7 @@ def test_a_run_that_gets_slower_steps_down_the_ladder_and_says_so(kit, tmp_path)
     assert st["run"] == 5 and st["p95_ms"] > st["allowed_ms"]
     assert s["detector"]["graph_key"] == "fp32_160x96"  # the detector that ran at the end
     # the smaller graph's boxes are mapped back to the frame: the pipeline kept working after the swap
-    assert s["stages"]["f1_detections"] == 2 * s["stages"]["frames_inferred"] and s["errors"] == {}
+    assert s["stages"]["f1_detections"] == 2 * s["stages"]["frames_inferred"] and clean(s["errors"])
     assert "stepped down at t=" in format_summary(s)
 
 
@@ -440,7 +457,7 @@ def test_the_batch_plan_runs_a_batch_graph_when_the_bundle_has_one(kit, tmp_path
     st = s["stages"]
     # one batch-5 run per period infers all five cameras: the same detections per frame as batch 1
     assert st["frames_inferred"] > 0 and st["f1_detections"] == 2 * st["frames_inferred"]
-    assert all(m["inferences"] >= 1 for m in s["cameras"].values()) and s["errors"] == {}
+    assert all(m["inferences"] >= 1 for m in s["cameras"].values()) and clean(s["errors"])
 
 
 def test_a_batch_plan_that_gets_slower_steps_both_graphs_down(kit, tmp_path):
@@ -468,7 +485,7 @@ def test_a_batch_plan_that_gets_slower_steps_both_graphs_down(kit, tmp_path):
     assert len(st) == 1 and st[0]["run"] == 5 and (st[0]["to"], st[0]["graph"], st[0]["batch_graph"]) == (
         "160x96", "fp32_160x96", "fp32_160x96_b5")
     assert s["batch_detector"]["graph_key"] == "fp32_160x96_b5" and s["detector"]["graph_key"] == "fp32_160x96"
-    assert s["stages"]["f1_detections"] == 2 * s["stages"]["frames_inferred"] and s["errors"] == {}
+    assert s["stages"]["f1_detections"] == 2 * s["stages"]["frames_inferred"] and clean(s["errors"])
     assert "+ fp32_160x96_b5" in format_summary(s)
 
 

@@ -380,7 +380,10 @@ def test_the_shipped_fastdds_profile_is_the_measured_one_and_fast_dds_loads_it()
 
 
 def test_replay_delivers_the_synthetic_rig_exactly(world):
-    runner = Ros2Source(_cfg(world, qos="reliable"), world["rig"])()
+    # depth 50 (5 s at 10 frames/s): the reader here is a test thread on a shared, loaded machine;
+    # with the default 5 a reader starved for 0.5 s drops a frame, which is the queue working, not a
+    # wrong delivery (dropping is tested on its own)
+    runner = Ros2Source(_cfg(world, qos="reliable", depth=50), world["rig"])()
     try:
         kinds = {s.info.name: (s.info.kind, s.info.pixel_format) for s in runner.streams}
         assert kinds["front_left"] == ("camera", "nv12") and kinds["rear_left"] == ("camera", "uyvy")
@@ -584,16 +587,26 @@ def test_daemon_runs_on_ros2_topics_and_publishes_its_results(world, tmp_path):
         dm.open()
         dm.plan(echo=lambda line: None)
         marks = {}
-        timers = [threading.Timer(3.0, lambda: (marks.setdefault("silent", time.monotonic()),
+        # marks in the clock of the diagnostics' header stamps (the node's: system time)
+        timers = [threading.Timer(3.0, lambda: (marks.setdefault("silent", time.time()),
                                                 world["command"]("silence rear_left"))),
-                  threading.Timer(5.5, lambda: (marks.setdefault("resumed", time.monotonic()),
+                  threading.Timer(5.5, lambda: (marks.setdefault("resumed", time.time()),
                                                 world["command"]("resume rear_left")))]
         for t in timers:
             t.start()
         s = dm.run()
         for t in timers:
             t.join()
-        time.sleep(1.0)  # the last messages on their way
+        # the last messages on their way: the listener's callbacks run on its own thread, which
+        # falls behind on a busy machine; wait (bounded) until it has every report and marker array
+        # published (both latched and reliable), not for a fixed time
+        pub = s["ros2_outputs"]["published"]
+        t_end = time.monotonic() + 60.0
+        def arrays_with_objects():
+            return sum(1 for _, a in list(rec["markers"]) if any(m.ns == "earlap/objects" for m in a.markers))
+
+        while time.monotonic() < t_end and (len(rec["reports"]) < pub["reports"] or arrays_with_objects() < pub["markers"]):
+            time.sleep(0.05)
     finally:
         ros.close()
     cams = s["cameras"]
@@ -636,10 +649,40 @@ def test_daemon_runs_on_ros2_topics_and_publishes_its_results(world, tmp_path):
     assert {"earlap: daemon"} | {f"earlap: camera {c}" for c in ENC} <= names
     daemon_vals = {kv.key: kv.value for kv in diags[-1][1].status[0].values}
     assert daemon_vals["guarantee"] == "True" and daemon_vals["rung"] and "outbox_backlog" in daemon_vals
-    during = [st_.message for t, d in diags if marks["silent"] + 1.0 < t < marks["resumed"]
-              for st_ in d.status if st_.name == "earlap: camera rear_left"]
+    during = [st_.message for _, d in diags if marks["silent"] + 1.0 < d.header.stamp.sec + 1e-9 * d.header.stamp.nanosec
+              < marks["resumed"] for st_ in d.status if st_.name == "earlap: camera rear_left"]
     assert "stalled" in during, during
     # detections: inferred frames (all of them when the listener kept up), 2 boxes each
     dets = [json.loads(m.data) for _, m in rec["detections"]]
     assert 0 < len(dets) <= st["frames_inferred"] and all(d["camera"] in ENC for d in dets)
     assert all(len(d["detections"]) == 2 and len(d["detections"][0]["box"]) == 4 for d in dets)
+
+
+def test_a_reader_that_falls_behind_loses_the_oldest_and_counts_it():
+    """The stream's bounded queue (``depth``): a reader behind by more than ``depth`` messages gets
+    the newest ones; what was dropped is counted, before the run apart from during it."""
+    from edge.sources.base import StreamInfo
+    from edge.sources.ros2 import _TopicStream
+
+    class Echo(_TopicStream):
+        def convert(self, msg, seq):
+            return msg
+
+    class Owner:
+        def release(self, s):
+            pass
+
+    s = Echo(StreamInfo("cam", "camera"), "/cam", object, 3, Owner())
+    for k in range(2):
+        s.push(k)
+    s.begin()  # what queued up before the run is stale
+    assert s.stats["dropped_before_start"] == 2 and s.peek() is None
+    for k in range(10, 15):
+        s.push(k)  # 5 messages into a queue of 3, nobody reading
+    assert s.stats["dropped"] == 2 and s.stats["messages"] == 7
+    got = []
+    for item in s.read():
+        got.append(item)
+        if len(got) == 3:
+            s.stop()
+    assert got == [12, 13, 14] and s.stats["delivered"] == 3

@@ -74,7 +74,7 @@ def test_reports_are_acknowledged_stored_and_marked_delivered(tmp_path):
             ob.put(make_report(f"obj-{i}", 1, priority=i / 10))
             fw.wake()
         assert wait_for(lambda: ob.counts()["delivered"] == 10)
-        assert fw.stop(flush_timeout_s=1.0)
+        assert fw.stop(flush_timeout_s=30.0)  # generous: it returns as soon as the thread has looked again
     finally:
         fw.stop()
         rx.close()

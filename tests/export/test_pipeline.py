@@ -196,5 +196,8 @@ def test_speed_json_records_what_the_table_prints(tmp_path, monkeypatch, make_ti
     assert not within_rounding(relu["speedup"] * 1.05, base["median_ms"], relu["median_ms"])
     # float-input graphs pay the host conversion in "frame to output"
     assert relu["frame_to_output_ms"] == pytest.approx(relu["median_ms"] + rec["host_preprocess_ms"], abs=2e-3)
-    assert f"| fp32-relu | {relu['median_ms']:.1f} |" in out_md.read_text()
+    # the table prints the unrounded median to 0.1 ms: one of the two ends of its +-0.5 us
+    # rounding interval formats to what the table has (.1f is monotone)
+    md = out_md.read_text()
+    assert any(f"| fp32-relu | {v:.1f} |" in md for v in (relu["median_ms"] - 5e-4, relu["median_ms"] + 5e-4))
     assert "| fp32-relu |" in capsys.readouterr().out
