@@ -20,6 +20,7 @@ from collections.abc import Callable
 
 import numpy as np
 
+from edge.liveness import FedByStream
 from edge.metrics import NO_CPU
 from edge.sharpness import frame_stats
 from edge.sources.base import CameraFrame, Pose, Scan, Stream, check_frame
@@ -30,7 +31,7 @@ log = logging.getLogger("edge.intake")
 __all__ = ["Intake", "ScanBuffer", "lower_priority"]
 
 
-class ScanBuffer:
+class ScanBuffer(FedByStream):
     """The last ``n`` LiDAR scans; ``nearest(stamp, max_age)`` is the one closest in time.
 
     ``nearest(..., wait_s=...)`` waits when no scan is near enough yet but one still may come: a
@@ -45,41 +46,12 @@ class ScanBuffer:
 
     def __init__(self, n: int = 8, stall_s: float = 1.0, clock=time.monotonic):
         self._scans: deque[Scan] = deque(maxlen=n)
-        self._cond = threading.Condition()
-        self._closed = False
-        self.stall_s = float(stall_s)
-        self._clock = clock
-        self._live_since: float | None = None  # the stream started (or its last scan came) at this time
-        self._ended = False
-
-    def started(self) -> None:
-        """The LiDAR stream is running (its thread started)."""
-        with self._cond:
-            self._live_since = self._clock()
-            self._ended = False
-
-    def ended(self) -> None:
-        """The LiDAR stream ended: no scan will come."""
-        with self._cond:
-            self._ended = True
-            self._cond.notify_all()
+        self._init_stream_state(threading.Condition(), stall_s, clock)
 
     def add(self, scan: Scan) -> None:
         with self._cond:
             self._scans.append(scan)
-            self._live_since = self._clock()
-            self._cond.notify_all()
-
-    def close(self) -> None:
-        """Wake every waiter for good (shutdown)."""
-        with self._cond:
-            self._closed = True
-            self._cond.notify_all()
-
-    @property
-    def closed(self) -> bool:
-        """Whether :meth:`close` was called (the run is stopping)."""
-        return self._closed
+            self._delivered()
 
     def _nearest(self, stamp: float, max_age_s: float) -> Scan | None:
         best = None
@@ -96,8 +68,7 @@ class ScanBuffer:
 
     def _may_come(self, stamp: float, max_age_s: float, now: float) -> bool:
         newest = max((s.stamp for s in self._scans), default=-math.inf)
-        live = self._live_since is not None and not self._ended and now - self._live_since < self.stall_s
-        return not self._closed and live and newest <= stamp + max_age_s
+        return self._stream_live(now) and newest <= stamp + max_age_s
 
     def nearest(self, stamp: float, max_age_s: float, wait_s: float = 0.0) -> Scan | None:
         deadline = time.monotonic() + wait_s
@@ -107,7 +78,7 @@ class ScanBuffer:
                 left = deadline - time.monotonic()
                 if best is not None or left <= 0 or not self._may_come(stamp, max_age_s, self._clock()):
                     return best
-                self._cond.wait(min(left, max(self.stall_s / 4, 0.01)))  # re-check the stall now and then
+                self._wait_step(left)
 
     def __len__(self) -> int:
         return len(self._scans)

@@ -29,6 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from edge.liveness import FedByStream
 from calib.rig import make_transform, matrix_to_quat_xyzw, quat_xyzw_to_matrix
 
 __all__ = [
@@ -97,7 +98,7 @@ class PoseHistoryConfig:
     max_extrapolation_s: float = 0.1  # hold the end pose this far beyond either end
 
 
-class PoseHistory:
+class PoseHistory(FedByStream):
     """A bounded, sorted, thread-safe history of ``T_world_base`` by timestamp (see module doc)."""
 
     def __init__(self, capacity: int = 4096, max_gap_s: float = 0.5, max_extrapolation_s: float = 0.1, *,
@@ -118,13 +119,8 @@ class PoseHistory:
         self._start = 0
         self._end = 0
         self._lock = threading.Condition()
-        # the odometry stream, as the intake reports it (for wait_for): whether one runs, since
-        # when it delivered last, whether it ended, and whether the history was closed (shutdown)
-        self._clock = clock
-        self.stall_s = float(stall_s)
-        self._live_since: float | None = None
-        self._ended = False
-        self._closed = False
+        # the odometry stream, as the intake reports it (for wait_for; edge.liveness)
+        self._init_stream_state(self._lock, stall_s, clock)
         self.rejected = {"non_finite": 0, "not_rotation": 0, "too_old": 0}
         self.misses = {"before": 0, "after": 0, "gap": 0, "empty": 0}
 
@@ -174,34 +170,10 @@ class PoseHistory:
             q = q / nq
         with self._lock:
             ok = self._insert(stamp, p, q)
-            self._live_since = self._clock()
-            self._lock.notify_all()
+            self._delivered()
             return ok
 
-    # ------------------------------------------------------------------- the stream's state
-    def started(self) -> None:
-        """An odometry stream runs (its thread started): :meth:`wait_for` may wait for it."""
-        with self._lock:
-            self._live_since = self._clock()
-            self._ended = False
-
-    def ended(self) -> None:
-        """The odometry stream ended: no pose will come."""
-        with self._lock:
-            self._ended = True
-            self._lock.notify_all()
-
-    def close(self) -> None:
-        """Wake every waiter for good (shutdown)."""
-        with self._lock:
-            self._closed = True
-            self._lock.notify_all()
-
-    @property
-    def closed(self) -> bool:
-        """Whether :meth:`close` was called (the run is stopping)."""
-        return self._closed
-
+    # ---------------------------------------------- waiting for odometry (edge.liveness)
     def may_still_come(self, stamp: float) -> bool:
         """Whether a pose at or after ``stamp`` can still arrive (see :meth:`wait_for`)."""
         with self._lock:
@@ -209,8 +181,7 @@ class PoseHistory:
 
     def _may_come(self, stamp: float, now: float) -> bool:
         newest = self._t[self._end - 1] if self._end > self._start else -math.inf
-        live = self._live_since is not None and not self._ended and now - self._live_since < self.stall_s
-        return not self._closed and live and newest < stamp
+        return self._stream_live(now) and newest < stamp
 
     def wait_for(self, stamp: float, wait_s: float) -> bool:
         """Wait until a pose at or after ``stamp`` is in the history; False when none came.
@@ -231,7 +202,7 @@ class PoseHistory:
                 left = deadline - time.monotonic()
                 if left <= 0 or not self._may_come(stamp, self._clock()):
                     return False
-                self._lock.wait(min(left, max(self.stall_s / 4, 0.01)))
+                self._wait_step(left)
 
     def _insert(self, stamp, p, q) -> bool:
         s, e = self._start, self._end
