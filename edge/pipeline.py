@@ -44,6 +44,27 @@ class StageCounts:
         return asdict(self)
 
 
+@dataclass
+class WaitStats:
+    """Waits for an input of a frame's time: how many, how many ended with it, the longest and
+    the total (seconds)."""
+
+    n: int = 0
+    came: int = 0
+    max_s: float = 0.0
+    total_s: float = 0.0
+
+    def add(self, seconds: float, came: bool) -> None:
+        self.n += 1
+        self.came += int(bool(came))
+        self.max_s = max(self.max_s, float(seconds))
+        self.total_s += float(seconds)
+
+    def to_dict(self) -> dict:
+        return {"n": self.n, "came": self.came, "max_ms": round(1e3 * self.max_s, 1),
+                "mean_ms": round(1e3 * self.total_s / self.n, 1) if self.n else None}
+
+
 class StageObserver(Protocol):
     """Told what each stage saw; returns a tag per f1 detection that later calls get back."""
 
@@ -98,6 +119,9 @@ class Pipeline:
         self.cpu = cpu
         self.observer = observer
         self.counts = StageCounts()
+        # how often (and how long) a detection waited for the pose or the sweep of its time:
+        # the odometry's and the LiDAR's lag behind the cameras, as the robot saw it
+        self.waits = {"pose": WaitStats(), "scan": WaitStats()}
         self.latest: dict[Any, Any] = {}  # object id -> its latest committed report
         self._unsaved: list = []
         self._T_bl = rig.lidar.T_base_lidar if rig.lidar is not None else None
@@ -143,8 +167,12 @@ class Pipeline:
         if len(keep) == 0:
             return []
         T_wb = self.poses.lookup(dets.stamp)
-        if T_wb is None and self.pose_wait_s > 0 and self.poses.wait_for(dets.stamp, self.pose_wait_s):
-            T_wb = self.poses.lookup(dets.stamp)  # the odometry had fallen behind the camera
+        if T_wb is None and self.pose_wait_s > 0:
+            w0 = time.monotonic()
+            came = self.poses.wait_for(dets.stamp, self.pose_wait_s)
+            self.waits["pose"].add(time.monotonic() - w0, came)
+            if came:
+                T_wb = self.poses.lookup(dets.stamp)  # the odometry had fallen behind the camera
         if T_wb is None:
             # a frame still in flight when the run stopped: its pose will not come, and that is the
             # stop, not a fault of the odometry (counted apart, so a clean run reads clean)
@@ -199,7 +227,11 @@ class Pipeline:
         if finder is None:
             return None
         rcfg = self.filters.range
-        scan = self.scans.nearest(stamp, rcfg.max_scan_age_s, wait_s=rcfg.scan_wait_s)
+        scan = self.scans.nearest(stamp, rcfg.max_scan_age_s)
+        if scan is None and rcfg.scan_wait_s > 0 and self.scans.may_still_come(stamp, rcfg.max_scan_age_s):
+            w0 = time.monotonic()
+            scan = self.scans.nearest(stamp, rcfg.max_scan_age_s, wait_s=rcfg.scan_wait_s)
+            self.waits["scan"].add(time.monotonic() - w0, scan is not None)
         if scan is None:
             key = "no_scan_at_stop" if getattr(self.scans, "closed", False) else "no_scan"  # (as no_pose_at_stop)
             self.count(key, detail=f"no LiDAR scan within {rcfg.max_scan_age_s} s of {stamp:.3f}")

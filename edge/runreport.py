@@ -238,6 +238,7 @@ def run_summary(d, cpu: dict, flushed, stuck: list[str]) -> dict:
             "f4_reports": c.reports,
             "f4_objects_reported": len(p.latest),
         },
+        "waits": {k: w.to_dict() for k, w in p.waits.items()},
         "reconciler": {**p.f3.stats, "solver": "process" if solver is not None else "inline",
                        **({"solver_calls": solver.calls, "solver_fallbacks": solver.fallbacks} if solver else {})},
         "comms": dict(p.f4.stats),

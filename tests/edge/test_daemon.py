@@ -173,6 +173,8 @@ def test_short_run_writes_a_sane_summary(kit, tmp_path):
     assert sum(cpu["percent_of_one_core"].values()) <= 100 * cpu["cores_used"] + 5
     assert s["memory"]["rss_bytes"] > 0 and s["memory"]["synthetic_cache_bytes"] > 0
     assert clean(s["errors"]) and s["stuck_streams"] == []
+    for w in s["waits"].values():  # for a pose or a sweep still to come: counted, and each bounded by its cap
+        assert 0 <= w["came"] <= w["n"] and (w["n"] == 0 or 0 <= w["max_ms"] <= 1e3 * 2.0 + 500)
     text = format_summary(s)
     assert "front" in text and "stages: f1" in text
     # the outbox is a valid SQLite database with what the summary says

@@ -218,3 +218,7 @@ def test_a_frame_ahead_of_the_odometry_waits_for_its_pose(world):
         p.process("front", *frame_and_dets(rig, box, stamp=0.5))
         late.join()
         assert count.counts == want and p.counts.f3 == (1 if not want else 0)
+        w = p.waits["pose"].to_dict()
+        assert (w["n"], w["came"]) == ((1, 1) if wait else (0, 0))
+        if wait:
+            assert 0 < w["max_ms"] == w["mean_ms"] < 30e3  # it waited for the pose, not for the cap
