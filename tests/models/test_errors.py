@@ -11,6 +11,7 @@ import pytest
 
 from models import errors as er
 from models import metrics as mt
+from models.meta import project_objects
 
 sys.path.insert(0, str(Path(__file__).parent))
 from test_eval import NAMES, make_dataset  # noqa: E402
@@ -100,14 +101,14 @@ def test_a_distractor_box_is_projected_with_the_frame_camera():
     ahead = {"name": "bucket", "position": [0.0, 0.0, 10.0], "extents": [2.0, 2.0, 2.0], "yaw": 0.0}
     behind = {"name": "cone", "position": [0.0, 0.0, -5.0], "extents": [1.0, 1.0, 1.0], "yaw": 0.0}
     turned = {"name": "box", "position": [0.0, 0.0, 10.0], "extents": [2.0, 2.0, 2.0], "yaw": np.pi / 4}
-    (name, box), = er.project_objects(_frame([ahead, behind]))
+    (name, box), = project_objects(_frame([ahead, behind]))
     # nearest face at z = 9: x, y = +-1 -> 50 -+ 100/9
     assert name == "bucket" and box == pytest.approx([50 - 100 / 9, 50 - 100 / 9, 50 + 100 / 9, 50 + 100 / 9])
     # yawed about the world z axis (here the image's vertical is y, so the box turns in x-y):
     # half-diagonal sqrt(2) in x at z = 9
-    (_, b2), = er.project_objects(_frame([turned]))
+    (_, b2), = project_objects(_frame([turned]))
     assert b2[0] == pytest.approx(50 - 100 * np.sqrt(2) / 9) and b2[1] == pytest.approx(b2[0])
-    assert er.project_objects({**_frame([ahead]), "camera": {"kind": "fisheye", "K": np.eye(3).tolist()}}) == []
+    assert project_objects({**_frame([ahead]), "camera": {"kind": "fisheye", "K": np.eye(3).tolist()}}) == []
     # a background detection on it is attributed to it
     gts = [np.zeros((0, 5))]
     dets = [np.array([det([40, 40, 60, 60], 0.9, 0), det([0, 0, 5, 5], 0.9, 0)], float)]
