@@ -29,10 +29,12 @@ class AugmentConfig:
     fliplr: float = 0.5  # probability of a horizontal flip
     mosaic: float = 0.0  # probability of a 4-image mosaic (at native scale)
     crop_object: float = 0.5  # with --crop: probability that the window is placed on a random object
+    crop_negative: float = 0.0  # with --crop: of the other windows, the fraction placed on a distractor (hard negatives)
     min_visible: float = 0.25  # a box cut by a crop or warp is kept if this fraction of it remains
 
     def __post_init__(self):
-        for name in ("hsv_h", "hsv_s", "hsv_v", "translate", "fliplr", "mosaic", "crop_object", "min_visible"):
+        for name in ("hsv_h", "hsv_s", "hsv_v", "translate", "fliplr", "mosaic", "crop_object", "crop_negative",
+                     "min_visible"):
             v = getattr(self, name)
             if not 0.0 <= v <= 1.0:
                 raise ValueError(f"augmentation '{name}' must be in [0, 1], got {v}")
@@ -123,18 +125,28 @@ def random_affine(img, cls, boxes, rng: np.random.Generator, cfg: AugmentConfig)
 
 
 def random_crop(img, cls, boxes, size: tuple[int, int], rng: np.random.Generator, object_p: float = 0.5,
-                min_visible: float = 0.25):
+                min_visible: float = 0.25, negative_p: float = 0.0):
     """A ``size`` (W, H) window at native scale; with probability ``object_p`` it contains the
-    centre of a random labelled object (most windows would otherwise hold only background)."""
+    centre of a random labelled object (most windows would otherwise hold only background).
+
+    Rows with ``cls < 0`` are hard negatives (distractors, not labels): of the windows not put on
+    an object, the fraction ``negative_p`` contains the centre of a random one. They are moved
+    and cut like the labels and returned with them; the caller drops them."""
     cw, ch = size
     h, w = img.shape[:2]
     if (cw, ch) == (w, h):
         return img, cls, boxes
     if cw > w or ch > h:
         raise ValueError(f"crop {cw}x{ch} larger than the image {w}x{h}")
-    if len(boxes) and rng.random() < object_p:
-        b = boxes[rng.integers(len(boxes))]
-        cx, cy = (b[0] + b[2]) / 2, (b[1] + b[3]) / 2
+    pos = np.flatnonzero(cls >= 0)
+    neg = np.flatnonzero(cls < 0)
+    target = None
+    if len(pos) and rng.random() < object_p:
+        target = boxes[pos[rng.integers(len(pos))]]
+    elif negative_p > 0 and len(neg) and rng.random() < negative_p:
+        target = boxes[neg[rng.integers(len(neg))]]
+    if target is not None:
+        cx, cy = (target[0] + target[2]) / 2, (target[1] + target[3]) / 2
         x_lo, x_hi = max(0, math.ceil(cx - cw)), min(w - cw, math.floor(cx))
         y_lo, y_hi = max(0, math.ceil(cy - ch)), min(h - ch, math.floor(cy))
         x0 = int(rng.integers(x_lo, x_hi + 1)) if x_hi >= x_lo else int(rng.integers(0, w - cw + 1))

@@ -42,6 +42,7 @@ log = logging.getLogger(__name__)
 IMAGE_SUFFIXES = (".bmp", ".jpg", ".jpeg", ".png", ".tif", ".tiff", ".webp")
 COORD_EPS = 1e-3  # normalized coordinates may overshoot [0, 1] by this much (float formatting); clipped
 SPLITS = ("train", "val", "test")
+NEGATIVE_MIN_PX = 8.0  # a distractor smaller than this (either side, network-input pixels) is no hard negative
 
 
 # ---------------------------------------------------------------------------------------------
@@ -253,6 +254,11 @@ class YoloDataset:
     window of that size is cut from the letterboxed image at native scale (the objects keep the
     pixel size they have at full-frame inference). Sampling is deterministic per
     ``(seed, epoch, index)``, whatever the loading order or the number of workers.
+
+    ``negatives`` (one (k, 4) x1 y1 x2 y2 array per image, source pixels) are hard negatives for
+    ``augment.crop_negative``: distractors a crop window may be placed on. They follow every
+    transform as the labels do and are dropped before the sample is returned; they never become
+    labels. :meth:`from_config` reads them from a synthetic set's render metadata.
     """
 
     def __init__(
@@ -264,6 +270,7 @@ class YoloDataset:
         crop: tuple[int, int] | None = None,
         seed: int = 0,
         source: str = "",
+        negatives: Sequence[np.ndarray] | None = None,
     ):
         if not files:
             raise UserError(f"dataset{' ' + source if source else ''} has no images; add images or fix the split")
@@ -283,13 +290,37 @@ class YoloDataset:
             if not cv2.haveImageReader(f):
                 raise UserError(f"{f}: not an image OpenCV can decode; fix or remove it")
         self.labels = [read_labels(label_path_for(f), self.nc) for f in self.files]
+        self.negatives = None
+        if augment is not None and augment.crop_negative > 0 and crop is not None:
+            if negatives is None:
+                raise UserError(f"dataset{' ' + source if source else ''}: crop_negative {augment.crop_negative} needs the "
+                                "distractors of each image (a synthetic set's meta/<split>.jsonl); set crop_negative: 0")
+            if len(negatives) != len(self.files):
+                raise ValueError(f"negatives: {len(negatives)} arrays for {len(self.files)} images")
+            self.negatives = [np.asarray(n, np.float64).reshape(-1, 4) for n in negatives]
         n_obj = sum(len(lb) for lb in self.labels)
         log.info("%s: %d images, %d objects, %d without objects", source or "dataset", len(self.files), n_obj,
                  sum(len(lb) == 0 for lb in self.labels))
 
     @classmethod
     def from_config(cls, data: DataConfig, split: str, imgsz, **kw) -> "YoloDataset":
-        return cls(data.images(split), data.nc, imgsz, source=f"{data.yaml_path} [{split}]", **kw)
+        files = data.images(split)
+        source = f"{data.yaml_path} [{split}]"
+        a = kw.get("augment")
+        if a is not None and a.crop_negative > 0 and kw.get("crop") is not None and "negatives" not in kw:
+            from models.meta import load_meta, project_objects
+
+            meta = load_meta(data.yaml_path, split, files)
+            if meta is None:
+                raise UserError(f"{source}: crop_negative {a.crop_negative} needs render metadata "
+                                f"(meta/{split}.jsonl next to data.yaml, written by edge-models synth); "
+                                "a real dataset has none: set crop_negative: 0")
+            kw["negatives"] = [np.array([b for _, b in project_objects(r)] if r else [], np.float64).reshape(-1, 4)
+                               for r in meta]
+            n = sum(len(x) for x in kw["negatives"])
+            log.info("%s: %d distractors in view of %d images (hard-negative windows: %.0f %% of the rest)",
+                     source, n, sum(len(x) > 0 for x in kw["negatives"]), 100 * a.crop_negative)
+        return cls(files, data.nc, imgsz, source=source, **kw)
 
     def __len__(self) -> int:
         return len(self.files)
@@ -316,19 +347,34 @@ class YoloDataset:
         xyxy[:, 3] = (lb[:, 2] + lb[:, 4] / 2) * h0
         return img, lb[:, 0].astype(np.int64), g.to_input(xyxy).astype(np.float32), g
 
-    def get(self, index: int, epoch: int = 0) -> Sample:
+    def with_negatives(self, index: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, Letterbox]:
+        """:meth:`load_letterboxed`, its labels followed by the image's hard negatives as class -1
+        (those at least ``NEGATIVE_MIN_PX`` on each side that fit in the crop window)."""
         img, cls, boxes, g = self.load_letterboxed(index)
+        if self.negatives is None or not len(self.negatives[index]):
+            return img, cls, boxes, g
+        nb = g.to_input(self.negatives[index])
+        w, h = nb[:, 2] - nb[:, 0], nb[:, 3] - nb[:, 1]
+        nb = nb[(w >= NEGATIVE_MIN_PX) & (h >= NEGATIVE_MIN_PX) & (w <= self.crop[0]) & (h <= self.crop[1])]
+        return (img, np.concatenate([cls, np.full(len(nb), -1, np.int64)]),
+                np.concatenate([boxes, nb.astype(np.float32)]), g)
+
+    def get(self, index: int, epoch: int = 0) -> Sample:
+        img, cls, boxes, g = self.with_negatives(index)
         a = self.augment
         if a is not None:
             rng = self.rng(epoch, index)
             if a.mosaic > 0 and rng.random() < a.mosaic and len(self) > 1:
                 others = rng.choice(len(self) - 1, size=3, replace=len(self) - 1 < 3)
                 others = [int(o) + (o >= index) for o in others]
-                parts = [(img, cls, boxes)] + [self.load_letterboxed(o)[:3] for o in others]
+                parts = [(img, cls, boxes)] + [self.with_negatives(o)[:3] for o in others]
                 img, cls, boxes = aug.mosaic4(parts, self.imgsz, rng, a.min_visible)
             img, cls, boxes = aug.random_affine(img, cls, boxes, rng, a)
             if self.crop is not None:
-                img, cls, boxes = aug.random_crop(img, cls, boxes, self.crop, rng, a.crop_object, a.min_visible)
+                img, cls, boxes = aug.random_crop(img, cls, boxes, self.crop, rng, a.crop_object, a.min_visible,
+                                                  a.crop_negative)
+            keep = cls >= 0  # hard negatives have placed the window; they are not labels
+            cls, boxes = cls[keep], boxes[keep]
             aug.hsv_gain(img, rng, a.hsv_h, a.hsv_s, a.hsv_v)
             if a.fliplr > 0 and rng.random() < a.fliplr:
                 img, boxes = aug.hflip(img, boxes)

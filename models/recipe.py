@@ -56,6 +56,7 @@ class Hyp:
     fliplr: float = 0.5
     mosaic: float = 1.0  # measured: better mAP at equal epochs on synthetic SubT data (docs/training.md)
     crop_object: float = 0.5
+    crop_negative: float = 0.0  # hard-negative windows (synthetic sets with render metadata; docs/training.md)
     min_visible: float = 0.25
 
     def augment(self) -> AugmentConfig:

@@ -296,3 +296,97 @@ def test_batches_are_deterministic_and_normalized(tmp_path):
     s0 = batch.samples[0]
     empty = collate([dataclasses.replace(s0, cls=s0.cls[:0], boxes=s0.boxes[:0])])
     assert empty.targets.shape == (0, 6)
+
+
+# ------------------------------------------------------------------------------- hard negatives
+
+K_META = [[100.0, 0.0, 96.0], [0.0, 100.0, 80.0], [0.0, 0.0, 1.0]]
+DISTRACTOR = {"name": "bucket", "position": [0.0, 0.0, 10.0], "extents": [2.0, 2.0, 2.0], "yaw": 0.0}
+NEG_BOX = (96 - 100 / 9, 80 - 100 / 9, 96 + 100 / 9, 80 + 100 / 9)  # DISTRACTOR seen by K_META, nearest face z = 9
+
+
+def make_negative_dataset(root: Path, n=4, with_meta=True) -> Path:
+    """192x160 frames: a labelled red square (class 0) and an unlabelled yellow one where the
+    render metadata's distractor projects (the hard negative)."""
+    (root / "images" / "train").mkdir(parents=True)
+    (root / "labels" / "train").mkdir(parents=True)
+    recs = []
+    for i in range(n):
+        img = np.full((160, 192, 3), 60, np.uint8)
+        x0 = 8 + 12 * i
+        cv2.rectangle(img, (x0, 10), (x0 + 23, 33), COLORS[0], -1)
+        x1, y1, x2, y2 = (round(v) for v in NEG_BOX)
+        cv2.rectangle(img, (x1, y1), (x2 - 1, y2 - 1), COLORS[3], -1)
+        cv2.imwrite(str(root / "images" / "train" / f"{i:03d}.png"), img)
+        (root / "labels" / "train" / f"{i:03d}.txt").write_text(f"0 {(x0 + 12) / 192:.6f} {22 / 160:.6f} {24 / 192:.6f} {24 / 160:.6f}\n")
+        recs.append({"image": f"images/train/{i:03d}.png", "width": 192, "height": 160,
+                     "camera": {"kind": "pinhole", "K": K_META}, "T_world_camera": np.eye(4).tolist(),
+                     "distractors": [DISTRACTOR]})
+    if with_meta:
+        (root / "meta").mkdir()
+        (root / "meta" / "train.jsonl").write_text("".join(__import__("json").dumps(r) + "\n" for r in recs))
+    (root / "data.yaml").write_text("train: images/train\nval: images/train\nnames: [red, green, blue]\n")
+    return root / "data.yaml"
+
+
+def _has_yellow(img) -> bool:
+    return colour_box(img, 3) is not None
+
+
+def test_random_crop_places_windows_on_negatives_and_returns_them_marked():
+    img = np.full((120, 200, 3), 60, np.uint8)
+    cv2.rectangle(img, (10, 10), (29, 29), COLORS[0], -1)
+    cv2.rectangle(img, (150, 80), (169, 99), COLORS[3], -1)
+    cls = np.array([0, -1])
+    boxes = np.array([[10, 10, 30, 30], [150, 80, 170, 100]], np.float32)
+    for seed in range(50):
+        c, cc, cb = aug.random_crop(img, cls, boxes, (48, 32), np.random.default_rng(seed), 0.0, 0.25, 1.0)
+        assert _has_yellow(c) and -1 in cc.tolist()  # the window holds the negative's centre
+        np.testing.assert_allclose(cb[cc == -1][0], colour_box(c, 3), atol=0)
+    # negative_p 0: the negative rows change nothing (same windows as without them, same draws)
+    for seed in range(50):
+        a = aug.random_crop(img, cls, boxes, (48, 32), np.random.default_rng(seed), 0.5, 0.25, 0.0)
+        b = aug.random_crop(img, cls[:1], boxes[:1], (48, 32), np.random.default_rng(seed), 0.5, 0.25)
+        np.testing.assert_array_equal(a[0], b[0])
+    # a window on an object is still taken first, with object_p
+    for seed in range(20):
+        c, cc, _ = aug.random_crop(img, cls, boxes, (48, 32), np.random.default_rng(seed), 1.0, 0.25, 1.0)
+        assert 0 in cc.tolist()
+
+
+def test_dataset_hard_negatives_from_render_metadata_never_become_labels(tmp_path):
+    yml = make_negative_dataset(tmp_path)
+    plain = dict(hsv_h=0, hsv_s=0, hsv_v=0, translate=0, scale=0, fliplr=0, mosaic=0.0, crop_object=0.0)
+    ds = YoloDataset.from_config(load_data_config(yml), "train", (192, 160),
+                                 augment=aug.AugmentConfig(**plain, crop_negative=1.0), crop=(64, 48))
+    assert ds.negatives is not None and all(len(n) == 1 for n in ds.negatives)
+    np.testing.assert_allclose(ds.negatives[0][0], NEG_BOX)
+    for i in range(len(ds)):
+        for epoch in range(5):
+            s = ds.get(i, epoch)
+            assert _has_yellow(s.image)  # every window on the distractor
+            assert (s.cls >= 0).all()  # and it is not a label
+            _boxes_follow_pixels(s.image, s.cls, s.boxes, tol=1e-3)
+    # with mosaic and scale the negatives follow the pixels: more yellow windows than without them
+    moved = dict(plain, translate=0.1, scale=0.3, mosaic=1.0)
+    counts = {}
+    for p in (0.0, 1.0):
+        d = YoloDataset.from_config(load_data_config(yml), "train", (192, 160),
+                                    augment=aug.AugmentConfig(**moved, crop_negative=p), crop=(64, 48))
+        samples = [d.get(i, e) for i in range(len(d)) for e in range(25)]
+        assert all((s.cls >= 0).all() for s in samples)
+        counts[p] = sum(_has_yellow(s.image) for s in samples)
+    assert counts[1.0] > counts[0.0] + 20 and counts[1.0] >= 0.8 * 100
+
+
+def test_hard_negatives_need_metadata(tmp_path):
+    yml = make_negative_dataset(tmp_path, with_meta=False)
+    cfg = aug.AugmentConfig(crop_negative=0.5)
+    with pytest.raises(UserError, match="render metadata"):
+        YoloDataset.from_config(load_data_config(yml), "train", (192, 160), augment=cfg, crop=(64, 48))
+    with pytest.raises(UserError, match="crop_negative"):
+        YoloDataset(list_images(load_data_config(yml), "train"), 3, (192, 160), augment=cfg, crop=(64, 48))
+    # without a crop (or at 0) the option is inert and needs nothing
+    assert YoloDataset.from_config(load_data_config(yml), "train", (192, 160), augment=cfg).negatives is None
+    with pytest.raises(ValueError, match="crop_negative"):
+        aug.AugmentConfig(crop_negative=1.5)
