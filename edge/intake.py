@@ -98,7 +98,7 @@ class Intake:
     """The windows, the pose history and the scan buffer, fed by :meth:`pump` (one thread per
     stream). ``count(kind, n, detail)`` is where bad items are counted (``edge.logutil.ErrorCounts``)."""
 
-    def __init__(self, windows: dict, poses, scans: ScanBuffer, streams: list[Stream], *, sharpness: str,
+    def __init__(self, windows: dict, poses: FedByStream, scans: ScanBuffer, streams: list[Stream], *, sharpness: str,
                  count: Callable[..., None], nice: int = 0):
         self.windows = windows
         self.poses = poses
@@ -168,7 +168,7 @@ class Intake:
         pose history learns the same of an odometry stream."""
         if any(s.info.kind == "lidar" for s in streams):
             self.scans.started()
-        if any(s.info.kind == "odometry" for s in streams) and hasattr(self.poses, "started"):
+        if any(s.info.kind == "odometry" for s in streams):
             self.poses.started()  # the same for the odometry: a frame may wait for its pose
         threads = []
         for s in streams:
@@ -210,6 +210,6 @@ class Intake:
         finally:
             if info.kind == "lidar":
                 self.scans.ended()
-            elif info.kind == "odometry" and hasattr(self.poses, "ended"):
+            elif info.kind == "odometry":
                 self.poses.ended()
             cpu.finish()
