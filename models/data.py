@@ -318,7 +318,8 @@ class YoloDataset:
             kw["negatives"] = [np.array([b for _, b in project_objects(r)] if r else [], np.float64).reshape(-1, 4)
                                for r in meta]
             n = sum(len(x) for x in kw["negatives"])
-            log.info("%s: %d distractors in view of %d images (hard-negative windows: %.0f %% of the rest)",
+            log.info("%s: %d distractor boxes projected into %d images (hard-negative windows: %.0f %% of those "
+                     "not on an object)",
                      source, n, sum(len(x) > 0 for x in kw["negatives"]), 100 * a.crop_negative)
         return cls(files, data.nc, imgsz, source=source, **kw)
 
