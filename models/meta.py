@@ -41,7 +41,7 @@ def load_meta(data_yaml: str | os.PathLike, split: str, files) -> list[dict] | N
     out = [by_path.get(os.path.normpath(str(Path(p).resolve()))) for p in files]
     missing = sum(r is None for r in out)
     if missing:
-        log.warning("%s: no metadata for %d of %d images; they get no rejected labels or attributions",
+        log.warning("%s: no metadata for %d of %d images; they get no rejected labels, attributions or hard negatives",
                     path, missing, len(out))
     return out
 
