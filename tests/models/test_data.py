@@ -1,6 +1,7 @@
 """Datasets: data.yaml, label validation, letterbox, augmentation geometry, batches."""
 
 import dataclasses
+import json
 from pathlib import Path
 
 import cv2
@@ -324,7 +325,7 @@ def make_negative_dataset(root: Path, n=4, with_meta=True) -> Path:
                      "distractors": [DISTRACTOR]})
     if with_meta:
         (root / "meta").mkdir()
-        (root / "meta" / "train.jsonl").write_text("".join(__import__("json").dumps(r) + "\n" for r in recs))
+        (root / "meta" / "train.jsonl").write_text("".join(json.dumps(r) + "\n" for r in recs))
     (root / "data.yaml").write_text("train: images/train\nval: images/train\nnames: [red, green, blue]\n")
     return root / "data.yaml"
 
